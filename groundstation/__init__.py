@@ -1,0 +1,1 @@
+"""The ground station: roles, formation files, SITL flights, live status."""

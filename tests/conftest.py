@@ -1,0 +1,36 @@
+"""Shared fixtures. Tests mirror the modules they test."""
+
+from __future__ import annotations
+
+import os
+
+# OpenBLAS busy-waits on its own threads after every call; on a 2-core
+# machine that steals the core the tests run on.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np
+import pytest
+
+from companion.config import load_heli_params
+from companion.core.params import HeliParams
+
+
+@pytest.fixture(scope="session")
+def params() -> HeliParams:
+    """The shipped Ikarus ECO parameters."""
+    return load_heli_params()
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(20261213)
+
+
+def random_state(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
+    """A state away from singularities: |pitch| < 0.6 rad."""
+    x = rng.normal(size=12) * scale
+    x[6] = rng.uniform(-0.8, 0.8)
+    x[7] = rng.uniform(-0.6, 0.6)
+    x[8] = rng.uniform(-np.pi, np.pi)
+    return x
