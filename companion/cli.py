@@ -5,7 +5,12 @@
 
 from __future__ import annotations
 
+import os
 import sys
+
+# Before numpy loads: OpenBLAS's worker threads busy-wait after each call and
+# steal the core a 100 Hz loop runs on (the core uses no BLAS on that path).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def main(argv: list[str] | None = None) -> int:

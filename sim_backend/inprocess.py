@@ -50,6 +50,8 @@ class FlightLog:
     solve_time_s: np.ndarray  # (T, n), nan without a role
     f_norm: np.ndarray  # (T, n)
     stats: list = field(default_factory=list)
+    # Shadow controllers: name -> (solve_time_s (T, n), f_norm (T, n), stats)
+    shadows: dict = field(default_factory=dict)
 
 
 def _disturbance_none(t: float, i: int) -> np.ndarray:
@@ -65,26 +67,35 @@ def fly(
     method: str = "cgmres",
     disturbance: Callable[[float, int], np.ndarray] = _disturbance_none,
     virtual_leader: Callable[[float], np.ndarray] | None = None,
+    shadows: dict[str, tuple[str, ControllerConfig]] | None = None,
 ) -> FlightLog:
     """Fly the group for ``duration_s`` and log it.
 
     ``disturbance(t, i)``: the force/torque [F_I, tau_B] on vehicle i (wind).
     ``virtual_leader(t)``: the 12-state of the path's virtual leader.
+    ``shadows``: name -> (method, config) of controllers that solve every
+    follower's problem at the same states right after the flying one,
+    without being applied: a fair side-by-side timing on a noisy machine.
     """
     config = config or ControllerConfig()
     n = len(vehicles)
     x = np.array([np.asarray(v.x0, dtype=float) for v in vehicles])
-    controllers = []
-    for v in vehicles:
-        if v.role is None:
-            controllers.append(None)
-            continue
-        sid = scheme_id(v.role.scheme)
-        sep = None
-        if len(v.role.leaders) == 2:
-            a, b = v.role.leaders
-            sep = float(np.linalg.norm(x[a, :3] - x[b, :3]))
-        controllers.append(make_controller(v.model, config, sid, np.array(v.role.desired), sep, method))
+
+    def build(cfg: ControllerConfig, how: str) -> list:
+        out = []
+        for v in vehicles:
+            if v.role is None:
+                out.append(None)
+                continue
+            sep = None
+            if len(v.role.leaders) == 2:
+                a, b = v.role.leaders
+                sep = float(np.linalg.norm(x[a, :3] - x[b, :3]))
+            out.append(make_controller(v.model, cfg, scheme_id(v.role.scheme), np.array(v.role.desired), sep, how))
+        return out
+
+    controllers = build(config, method)
+    shadow_ctls = {name: build(cfg, how) for name, (how, cfg) in (shadows or {}).items()}
     steps = round(duration_s / dt)
     sub = max(1, int(np.ceil(dt / plant_dt - 1e-9)))
     log = FlightLog(
@@ -95,6 +106,8 @@ def fly(
         solve_time_s=np.full((steps, n), np.nan),
         f_norm=np.full((steps, n), np.nan),
     )
+    for name in shadow_ctls:
+        log.shadows[name] = (np.full((steps, n), np.nan), np.full((steps, n), np.nan), [])
     k_work = np.empty((6, NX))
     e = np.empty(4)
     t = 0.0
@@ -108,6 +121,12 @@ def fly(
             nodes, rates = constant_velocity_forecast(states, ctl.ocp.n_steps, ctl.ocp.dtau)
             u, st = ctl.update(t, x[i], nodes, dt, leader_rates=rates)
             u_all[i] = u
+            for name, ctls in shadow_ctls.items():
+                _, sst = ctls[i].update(t, x[i], nodes, dt, leader_rates=rates)
+                times, norms, sstats = log.shadows[name]
+                times[step, i] = sst.solve_time_s
+                norms[step, i] = sst.f_norm
+                sstats.append((step, i, sst))
             log.solve_time_s[step, i] = st.solve_time_s
             log.f_norm[step, i] = st.f_norm
             log.stats.append((step, i, st))

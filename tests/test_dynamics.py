@@ -7,7 +7,7 @@ import pytest
 from conftest import random_state
 from scipy.optimize import fsolve
 
-from companion.core.dynamics import f_c, hover_trim, jacobians, rotation
+from companion.core.dynamics import f_c, hover_trim, jacobians, rotation, sincos
 from companion.core.params import ActuatorLimits, HeliParams
 
 
@@ -99,3 +99,11 @@ def test_rotation_is_zyx_and_orthonormal(rng):
         ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
         rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
         assert np.allclose(r, rz @ ry @ rx, atol=1e-14)
+
+
+def test_fast_sincos_matches_libm_to_one_ulp(rng):
+    for a in np.concatenate([rng.uniform(-60, 60, 20000), rng.uniform(-1e-3, 1e-3, 1000), [0.0, np.pi, -np.pi / 2]]):
+        s, c = sincos(a)
+        # fdlibm's kernels: within 1 ulp of 1 (2.2e-16) of the correctly rounded value.
+        assert abs(s - np.sin(a)) <= 2.3e-16 and abs(c - np.cos(a)) <= 2.3e-16
+    assert sincos(1e6) == (np.sin(1e6), np.cos(1e6))  # libm beyond the reduction's range

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.jit import njit, njit_inline
+from companion.core.jit import njit, njit_exact, njit_inline
 from companion.core.params import HP_CD, HP_G, HP_I, HP_IINV, HP_KM, HP_LR, HP_LT, HP_M, HeliParams
 from companion.core.state import NU, NX
 
@@ -50,14 +50,47 @@ def rotation_into(phi, theta, psi, out):
 
 FRAME = 15  # cos/sin of roll, pitch, yaw, then R_IB row-major
 
+# fdlibm's minimax kernels of sin and cos on [-pi/4, pi/4] (error < 2^-58)
+# and a two-part pi/2 for the argument reduction.
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+_PIO2_HI, _PIO2_LO, _TWO_OVER_PI = 1.57079632673412561417e00, 6.07710050650619224932e-11, 6.36619772367581382433e-01
+
+
+@njit_exact
+def sincos(a):
+    """(sin a, cos a) to 1 ulp, about twice as fast as two libm calls.
+
+    The residual evaluates six of them per horizon node; libm's sincos was
+    the largest single item in its profile. Beyond |a| = 1e5 the two-part
+    reduction loses bits, and libm takes over.
+    """
+    if not abs(a) < 1e5:
+        return math.sin(a), math.cos(a)
+    n = math.floor(a * _TWO_OVER_PI + 0.5)
+    r = (a - n * _PIO2_HI) - n * _PIO2_LO
+    z = r * r
+    s = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+    c = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
+    q = int(n) & 3
+    if q == 0:
+        return s, c
+    if q == 1:
+        return c, -s
+    if q == 2:
+        return -s, -c
+    return -c, s
+
 
 @njit_inline
 def frame_into(x, fr):
     """The trigonometry of x's attitude, computed once per horizon node and
     shared by the dynamics, its derivatives and the formation outputs."""
-    cf, sf = math.cos(x[6]), math.sin(x[6])
-    ct, st = math.cos(x[7]), math.sin(x[7])
-    cp, sp = math.cos(x[8]), math.sin(x[8])
+    sf, cf = sincos(x[6])
+    st, ct = sincos(x[7])
+    sp, cp = sincos(x[8])
     fr[0], fr[1], fr[2], fr[3], fr[4], fr[5] = cf, sf, ct, st, cp, sp
     fr[6] = ct * cp
     fr[7] = sf * st * cp - cf * sp

@@ -37,7 +37,7 @@ import math
 
 import numpy as np
 
-from companion.core.dynamics import FRAME, frame_into
+from companion.core.dynamics import FRAME, frame_into, sincos
 from companion.core.jit import njit, njit_inline
 from companion.core.params import HP_D, HeliParams
 from companion.core.state import NX
@@ -75,10 +75,9 @@ def wrap_angle(a):
 @njit_inline
 def control_point_into(x, hp, out):
     """out = p + R_IB d: the control point of a helicopter in NED [m]."""
-    phi, theta, psi = x[6], x[7], x[8]
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
+    sf, cf = sincos(x[6])
+    st, ct = sincos(x[7])
+    sp, cp = sincos(x[8])
     dx, dy, dz = hp[HP_D], hp[HP_D + 1], hp[HP_D + 2]
     out[0] = x[0] + ct * cp * dx + (sf * st * cp - cf * sp) * dy + (cf * st * cp + sf * sp) * dz
     out[1] = x[1] + ct * sp * dx + (sf * st * sp + cf * cp) * dy + (cf * st * sp - sf * cp) * dz

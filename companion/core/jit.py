@@ -36,6 +36,15 @@ def njit_inline(fn: Callable[..., Any]) -> Callable[..., Any]:
     return numba.njit(cache=True, error_model="numpy", fastmath=FASTMATH, inline="always")(fn)
 
 
+def njit_exact(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``njit`` without reassociation, for arithmetic whose order is the
+    algorithm (the argument reduction of ``dynamics.sincos``). LLVM keeps the
+    flags per instruction when it inlines the call."""
+    if not HAVE_NUMBA:
+        return fn
+    return numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(fn)
+
+
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``fn`` with numba (cached on disk) or return it unchanged.
 

@@ -40,6 +40,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -96,9 +97,8 @@ class SolverSettings:
             raise ValueError(f"warm_start must be in [0, 1] (got {self.warm_start})")
 
 
-@dataclass(frozen=True)
-class SolveStats:
-    """What one update did.
+class SolveStats(NamedTuple):
+    """What one update did (a NamedTuple: built at 100 Hz, it must be cheap).
 
     ``f_norm`` is |F(t, x, U)| of the solution the update started from (for
     C/GMRES: how far the last update's solution is from optimal at the new
@@ -209,6 +209,7 @@ class _Layout:
         self.lay[L_END] = offset
         self.arena = np.zeros(offset)
         self.n_obstacles = n_obstacles
+        self.uout = self.view("uout")
 
     def view(self, name: str) -> np.ndarray:
         return self.arena[self.slices[name]]
@@ -876,7 +877,7 @@ class _Controller:
             lay.arena,
             lay.lay,
         )
-        u = lay.view("uout").copy()
+        u = lay.uout.copy()
         return u, SolveStats(fn, k, res, time.perf_counter() - t0, evals, nit, started)
 
     def _regrow(self, n_obstacles: int) -> None:
