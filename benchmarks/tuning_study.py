@@ -165,10 +165,10 @@ def robustness(quick: bool) -> list[dict]:
         )
         for _ in range(n)
     ]
-    configs = [(2, 0.5), (3, 0.5), (3, 1.0)]
+    configs = [(2, 0.5, 2.0), (3, 0.5, 2.0), (3, 1.0, 2.0), (3, 0.5, 0.2), (3, 0.5, 0.0)]
     rows = []
-    for k, w in configs:
-        cfg = replace(ControllerConfig(), k_max=k, warm_start=w)
+    for k, w, tct in configs:
+        cfg = replace(ControllerConfig(), k_max=k, warm_start=w, observer_torque_time_constant_s=tct)
         ok = 0
         for j, (ang, dist, dz, dyaw, scale) in enumerate(draws):
             scheme = ("l-alpha", "l-l")[j % 2]
@@ -183,7 +183,7 @@ def robustness(quick: bool) -> list[dict]:
             rows.append(
                 {"study": "robust", "k_max": k, "warm_start": w, "draw": j, "scheme": scheme, "scale": scale, **o}
             )
-        print(f"random starts k_max={k} warm_start={w:g}: {ok}/{n} converged", flush=True)
+        print(f"random starts k_max={k} warm_start={w:g} torque observer tau={tct:g} s: {ok}/{n} converged", flush=True)
     return rows
 
 

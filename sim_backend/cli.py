@@ -1,13 +1,137 @@
-"""``heliform-sitl``: the simulator's command line."""
+"""``heliform-sitl [SCENARIO]``: the simulated helicopters, as MAVLink vehicles.
+
+    heliform-sitl                                   # the paper's six, real time
+    heliform-sitl --out udpout:127.0.0.1:14550      # ... and telemetry to a ground station
+    heliform-sitl my_scenario.yaml --clock lockstep --state-log states.bin
+    heliform-sitl --bench                           # sim-seconds per wall-second for 1..48 vehicles
+
+Vehicle N listens on 127.0.0.1:(14560 + N) for its companion and anyone else.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import signal
 import sys
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="heliform-sitl",
+        description="Software-in-the-loop Ikarus ECO helicopters over MAVLink/UDP.",
+        epilog="Vehicle N listens on BIND:(BASE_PORT + N).",
+    )
+    ap.add_argument("scenario", nargs="?", help="scenario YAML (default: configs/paper_triangle6.yaml)")
+    ap.add_argument(
+        "--out",
+        action="append",
+        default=[],
+        metavar="ADDR",
+        help="also stream every vehicle's telemetry to ADDR (repeatable), e.g. udpout:127.0.0.1:14550",
+    )
+    ap.add_argument(
+        "--clock",
+        choices=("realtime", "lockstep"),
+        default="realtime",
+        help="realtime (default) or lockstep with the companions",
+    )
+    ap.add_argument("--bind", default="127.0.0.1", metavar="HOST", help="address the vehicles listen on")
+    ap.add_argument("--base-port", type=int, default=14560, metavar="P", help="vehicle N listens on P + N")
+    ap.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after S simulated seconds (default: run until interrupted)",
+    )
+    ap.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    ap.add_argument("--state-log", metavar="FILE", help="write every step's states and inputs (float64)")
+    ap.add_argument(
+        "--lockstep-timeout",
+        type=float,
+        default=0.5,
+        metavar="S",
+        help="lockstep: wall seconds to wait for a command before counting a miss",
+    )
+    ap.add_argument(
+        "--start-gate",
+        action="store_true",
+        help="lockstep: hold simulated time at 0 until every vehicle is in OFFBOARD",
+    )
+    ap.add_argument(
+        "--failsafe-timeout",
+        type=float,
+        default=0.3,
+        metavar="S",
+        help="hover-hold after S simulated seconds without actuator commands",
+    )
+    ap.add_argument("--summary", metavar="FILE", help="write the end-of-run counters as JSON")
+    ap.add_argument("--bench", action="store_true", help="run the lockstep benchmark instead of a flight")
+    ap.add_argument("--bench-json", action="store_true", help="with --bench: print JSON")
+    return ap
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("heliform-sitl: the MAVLink SITL is not built yet (issue 3)", file=sys.stderr)
-    return 2
+    args = build_parser().parse_args(argv)
+    from companion.config import ConfigError
+    from companion.link import AddressError, parse_address
+
+    if args.bench:
+        from sim_backend.bench import main as bench_main
+
+        return bench_main(json_out=args.bench_json)
+    try:
+        outs = tuple(parse_address(a) for a in args.out)
+        for a in outs:
+            if a.mode != "out":
+                raise AddressError(f"--out {a}: an output must be udpout:HOST:PORT (or HOST:PORT)")
+        from companion.scenario import load_scenario
+        from sim_backend.simulator import SimOptions, Simulator
+
+        scenario = load_scenario(args.scenario)
+        options = SimOptions(
+            clock=args.clock,
+            bind_host=args.bind,
+            base_port=args.base_port,
+            outs=outs,
+            lockstep_timeout_s=args.lockstep_timeout,
+            start_gate=args.start_gate,
+            failsafe_timeout_s=args.failsafe_timeout,
+            seed=args.seed,
+            state_log=args.state_log,
+        )
+        sim = Simulator(scenario, options)
+    except (ConfigError, AddressError, ValueError) as exc:
+        print(f"heliform-sitl: {exc}", file=sys.stderr)
+        return 2
+
+    def _stop(signum, frame):
+        sim.stop()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+    ports = ", ".join(f"{s}: {args.bind}:{p}" for s, p in sim.ports().items())
+    print(
+        f"heliform-sitl: {scenario.name}; {len(sim.vehicles)} vehicles ({ports}); clock {args.clock}"
+        + (f"; telemetry to {', '.join(map(str, outs))}" if outs else ""),
+        flush=True,
+    )
+    try:
+        summary = sim.run(args.duration)
+    finally:
+        sim.close()
+    print(
+        f"heliform-sitl: stopped at t = {summary['sim_time_s']:.2f} s, simulated/wall = {summary['sim_to_wall']:.2f}",
+        flush=True,
+    )
+    if args.summary:
+        with open(args.summary, "w") as f:
+            json.dump(summary, f, indent=1)
+    return 0
 
 
 if __name__ == "__main__":

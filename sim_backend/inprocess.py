@@ -138,7 +138,9 @@ def fly(
         for i, v in enumerate(vehicles):
             if v.role is not None:
                 sid = scheme_id(v.role.scheme)
-                y, _ = formation_output(sid, x[i], _leader_states(v.role, x, t, virtual_leader), v.model)
+                y, _ = formation_output(
+                    sid, x[i], _leader_states(v.role, x, t, virtual_leader), v.model, config.yaw_relative
+                )
                 error_into(sid, y, np.asarray(v.role.desired, dtype=float), e)
                 log.error[step, i] = e
     return log

@@ -9,6 +9,8 @@ wrapper.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from companion.core.dynamics import fc_into
@@ -59,3 +61,48 @@ def transition(
     dist = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
     integrate_into(out, np.asarray(u, dtype=float), params.packed, dist, dt / substeps, substeps, np.empty((6, NX)))
     return out
+
+
+@njit
+def step_into(x, u, hp, dist, dt, substeps, ground_down, k):
+    """Advance x in place by dt (``substeps`` RK4 steps, zero-order hold on u)
+    with the ground at NED z = ``ground_down``; returns True if on the ground.
+
+    Nothing goes below the ground: a helicopter that reaches it stops there
+    (no bounce), level on its skids with its heading kept, until its thrust
+    lifts it again (the next step's rates then point up).
+    """
+    h = dt / substeps
+    nxt = k[5]
+    on_ground = False
+    for _ in range(substeps):
+        rk4_into(x, u, hp, dist, h, nxt, k)
+        for i in range(NX):
+            x[i] = nxt[i]
+        if x[2] >= ground_down:
+            on_ground = True
+            x[2] = ground_down
+            for i in (3, 4, 5, 6, 7, 9, 10, 11):
+                x[i] = 0.0
+    return on_ground
+
+
+class Plant:
+    """The stateful wrapper: one helicopter's truth state and parameters."""
+
+    def __init__(self, params: HeliParams, x0: np.ndarray, ground_down: float = 0.0, max_step: float = 0.002) -> None:
+        self.params = params
+        self.x = np.array(x0, dtype=float)
+        self.ground_down = float(ground_down)
+        self.max_step = float(max_step)
+        self.on_ground = bool(self.x[2] >= self.ground_down)
+        self._k = np.empty((6, NX))
+        self._hp = params.packed
+        self._substeps: dict[float, int] = {}
+
+    def step(self, u: np.ndarray, dt: float, disturbance: np.ndarray) -> np.ndarray:
+        substeps = self._substeps.get(dt)
+        if substeps is None:
+            substeps = self._substeps[dt] = max(1, math.ceil(dt / self.max_step - 1e-9))
+        self.on_ground = step_into(self.x, u, self._hp, disturbance, dt, substeps, self.ground_down, self._k)
+        return self.x

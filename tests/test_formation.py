@@ -69,6 +69,11 @@ def test_outputs_invariant_under_common_translation_and_yaw(offset_point, rng, s
         # follower's own yaw turns with the group. Roundoff on ~10 m positions.
         assert np.allclose(y1[:3], y0[:3], atol=1e-9)
         assert wrap_angle(y1[3] - y0[3] - yaw) == pytest.approx(0.0, abs=1e-12)
+        # With the yaw relative to the leader's, all four are invariant.
+        r0, _ = formation_output(scheme, group[2], group[:2], offset_point, yaw_relative=True)
+        r1, _ = formation_output(scheme, moved[2], moved[:2], offset_point, yaw_relative=True)
+        assert np.allclose(r1[:3], r0[:3], atol=1e-9)
+        assert wrap_angle(r1[3] - r0[3]) == pytest.approx(0.0, abs=1e-12)
 
 
 def _zero_offset(params: HeliParams) -> HeliParams:

@@ -51,13 +51,17 @@ class ControllerConfig:
     collision_radius_m: float = 1.5  # r_s
     offset_free: bool = True
     observer_time_constant_s: float = 0.2
+    observer_torque_time_constant_s: float = 2.0  # slower than the force: see docs/tuning.md; 0: off
     horizon_growth_rate: float = 1.0  # [1/s]
+    yaw_relative: bool = True  # desired yaw relative to the leader's, so the formation turns with it
     precondition: bool = True
     newton_tol: float = 1e-6
     newton_max_iter: int = 50
 
     def __post_init__(self) -> None:
         positive = ("horizon_dt_s", "zeta", "q_position", "fd_step", "collision_radius_m", "observer_time_constant_s")
+        if not self.observer_torque_time_constant_s >= 0.0:
+            raise ValueError("observer_torque_time_constant_s must be >= 0 (0: off)")
         for name in positive:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0.0):
                 raise ValueError(f"{name} must be a finite number > 0 (got {getattr(self, name)})")
@@ -92,6 +96,7 @@ class ControllerConfig:
             newton_max_iter=self.newton_max_iter,
             offset_free=self.offset_free,
             observer_time_constant_s=self.observer_time_constant_s,
+            observer_torque_time_constant_s=self.observer_torque_time_constant_s,
             horizon_growth_rate=self.horizon_growth_rate,
             warm_start=self.warm_start,
         )
@@ -147,6 +152,7 @@ def make_problem(
         collision_radius_m=config.collision_radius_m,
         state_weights=tuple(w),
         terminal_state_scale=config.terminal_state_scale,
+        yaw_relative=config.yaw_relative,
     )
 
 

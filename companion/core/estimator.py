@@ -21,8 +21,9 @@ from companion.core.state import NX
 
 
 @njit
-def observer_step(x_prev, x, u_prev, dt, gain, limit_f, limit_t, hp, dist, work):
-    """One filter step; updates ``dist`` in place.
+def observer_step(x_prev, x, u_prev, dt, gain_f, gain_t, limit_f, limit_t, hp, dist, work):
+    """One filter step; updates ``dist`` in place. ``gain_f``, ``gain_t``:
+    the per-step gains of the force and the torque estimate (0 disables).
 
     The model's rates are taken at the midpoint of the interval (trapezoid),
     so a smooth motion is not mistaken for a disturbance at first order.
@@ -36,11 +37,11 @@ def observer_step(x_prev, x, u_prev, dt, gain, limit_f, limit_t, hp, dist, work)
     inv_dt = 1.0 / dt
     for k in range(3):
         acc = (x[3 + k] - x_prev[3 + k]) * inv_dt - fd[3 + k]
-        dist[k] += gain * m * acc
+        dist[k] += gain_f * m * acc
         dist[k] = min(max(dist[k], -limit_f), limit_f)
     for r in range(3):
         acc = 0.0
         for c in range(3):
             acc += hp[HP_I + 3 * r + c] * ((x[9 + c] - x_prev[9 + c]) * inv_dt - fd[9 + c])
-        dist[3 + r] += gain * acc
+        dist[3 + r] += gain_t * acc
         dist[3 + r] = min(max(dist[3 + r], -limit_t), limit_t)

@@ -22,6 +22,10 @@ components to match the four inputs:
   path with it; it is the Cartesian form of l-alpha and has no singularity at
   l = 0.
 
+The fourth output is Eq. (10)'s absolute yaw, or (``yaw_rel``, the default
+of a formation role) the yaw relative to the (first) leader's, so that the
+whole formation turns when its leader does.
+
 At degenerate geometry (l = 0, three collinear control points, leaders on
 one vertical) the angle is defined as ``atan2`` of a vanishing pair and its
 gradient is regularized to zero: finite, never NaN.
@@ -58,7 +62,7 @@ ANGLE_MASK = {  # wrapped into [-pi, pi) in the error
     L_ALPHA: (False, True, False, True),
     L_L: (False, False, True, True),
 }
-GEO = 8  # leader geometry per node: control point (3), cos(yaw), sin(yaw), velocity (3)
+GEO = 9  # leader geometry per node: control point (3), cos(yaw), sin(yaw), velocity (3), yaw
 
 # Regularization of the angle gradients at degenerate geometry [m].
 _EPS = 1e-6
@@ -93,6 +97,7 @@ def geometry_into(state, hp, out):
     out[5] = state[3]
     out[6] = state[4]
     out[7] = state[5]
+    out[8] = state[8]
 
 
 @njit_inline
@@ -114,6 +119,7 @@ def geometry_rate_into(state, rate, hp, fr, out, dout):
     out[5] = state[3]
     out[6] = state[4]
     out[7] = state[5]
+    out[8] = state[8]
     # d(R d) = R (e_x x d) dphi + R (a x d) dtheta + e_z x (R d) dpsi (see output_frame).
     ax, ay, az = 0.0, -dz * rate[6], dy * rate[6]
     bx, by, bz = (cf * dz + sf * dy) * rate[7], -sf * dx * rate[7], -cf * dx * rate[7]
@@ -126,6 +132,7 @@ def geometry_rate_into(state, rate, hp, fr, out, dout):
     dout[5] = rate[3]
     dout[6] = rate[4]
     dout[7] = rate[5]
+    dout[8] = rate[8]
 
 
 @njit
@@ -145,7 +152,7 @@ def leader_geometry_into(states, rates, shift, hp, out):
 
 
 @njit
-def output_into(scheme, x, hp, geo1, geo2, y, jac):
+def output_into(scheme, yaw_rel, x, hp, geo1, geo2, y, jac):
     """y = g(x) for the follower state x; jac (4x6) = dy/d[p (3), phi, theta, psi].
 
     geo1/geo2: the leaders' geometry at this node (geo2 unused but for l-l).
@@ -153,13 +160,13 @@ def output_into(scheme, x, hp, geo1, geo2, y, jac):
     """
     fr = np.empty(FRAME)
     frame_into(x, fr)
-    output_frame(scheme, x, fr, hp, geo1, geo2, y, jac)
+    output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac)
 
 
 @njit_inline
-def output_frame(scheme, x, fr, hp, geo1, geo2, y, jac):
+def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
     """``output_into`` with x's attitude trigonometry ``fr`` at hand."""
-    psi = x[8]
+    psi = x[8] - geo1[8] if yaw_rel else x[8]
     cf, sf = fr[0], fr[1]
     r00, r01, r02 = fr[6], fr[7], fr[8]
     r10, r11, r12 = fr[9], fr[10], fr[11]
@@ -183,7 +190,7 @@ def output_frame(scheme, x, fr, hp, geo1, geo2, y, jac):
     for r in range(4):
         for c in range(6):
             jac[r, c] = 0.0
-    y[3] = psi
+    y[3] = psi  # the follower's yaw, absolute or relative to (first) leader's
     jac[3, 5] = 1.0
     if scheme == L_L:
         # Eqs. (13)-(14): distances to both leaders' control points.
@@ -305,12 +312,14 @@ def leader_geometry(leaders: np.ndarray, params: HeliParams) -> np.ndarray:
 
 
 def formation_output(
-    scheme: str | int, x: np.ndarray, leaders: np.ndarray, params: HeliParams
+    scheme: str | int, x: np.ndarray, leaders: np.ndarray, params: HeliParams, yaw_relative: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """(y (4,), dy/dx (4x12)) of the follower state x given leader states.
 
     ``leaders``: (n, 12) states of the leader(s), one for l-alpha and track,
-    two for l-l (leader 1 then leader 2).
+    two for l-l (leader 1 then leader 2). ``yaw_relative``: the fourth
+    output is the follower's yaw minus its (first) leader's, not Eq. (10)'s
+    absolute yaw.
     """
     sid = scheme_id(scheme)
     geo = leader_geometry(leaders, params)
@@ -318,7 +327,7 @@ def formation_output(
         raise ValueError(f"scheme {scheme!r} needs {N_LEADERS[sid]} leader state(s), got {geo.shape[0]}")
     y = np.empty(4)
     jac6 = np.empty((4, 6))
-    output_into(sid, np.asarray(x, dtype=float), params.packed, geo[0], geo[-1], y, jac6)
+    output_into(sid, yaw_relative, np.asarray(x, dtype=float), params.packed, geo[0], geo[-1], y, jac6)
     jac = np.zeros((4, NX))
     jac[:, 0:3] = jac6[:, 0:3]
     jac[:, 6:9] = jac6[:, 3:6]

@@ -75,6 +75,7 @@ class SolverSettings:
     newton_inner: int = 60  # GMRES iterations per Newton step (at most)
     offset_free: bool = True  # estimate a disturbance force/torque
     observer_time_constant_s: float = 0.2
+    observer_torque_time_constant_s: float = 2.0  # slower than the force: see docs/tuning.md; 0: off
     # Horizon T(t) = T_f (1 - exp(-rate (t - t_start))) after every (re)start;
     # 0 starts with Newton on the full horizon.
     horizon_growth_rate: float = 1.0
@@ -91,6 +92,8 @@ class SolverSettings:
             raise ValueError("Newton settings must be positive")
         if not self.observer_time_constant_s > 0.0:
             raise ValueError("observer_time_constant_s must be > 0")
+        if not self.observer_torque_time_constant_s >= 0.0:
+            raise ValueError("observer_torque_time_constant_s must be >= 0 (0: no torque estimate)")
         if not self.horizon_growth_rate >= 0.0:
             raise ValueError(f"horizon_growth_rate must be >= 0 (got {self.horizon_growth_rate})")
         if not 0.0 <= self.warm_start <= 1.0:
@@ -152,8 +155,8 @@ P_HP = 0
 P_CFG = P_HP + HP_SIZE
 P_TP = P_CFG + C_SIZE
 P_S = P_TP + T_SIZE
-S_H, S_ZETA, S_TOL, S_OBS_TC, S_LIM_F, S_LIM_T, S_GROWTH, S_DTAU, S_WARM = range(9)
-PROB_SIZE = P_S + 9
+S_H, S_ZETA, S_TOL, S_OBS_TC, S_LIM_F, S_LIM_T, S_GROWTH, S_DTAU, S_WARM, S_OBS_TC_T = range(10)
+PROB_SIZE = P_S + 10
 
 # Flags in the arena: started, t_start, have x_prev.
 F_STARTED, F_TSTART, F_HAVE_PREV = range(3)
@@ -602,8 +605,9 @@ def step_kernel(
         flags[F_TSTART] = t
     # Offset-free: the force/torque the model missed over the last period.
     if lay[L_OFFSET_FREE] != 0 and flags[F_HAVE_PREV] != 0.0 and dt > 0.0:
-        gain = min(1.0, dt / s[S_OBS_TC])
-        observer_step(xprev, x, uout, dt, gain, s[S_LIM_F], s[S_LIM_T], hp, dist, obsw[:2, :NX])
+        gain_f = min(1.0, dt / s[S_OBS_TC])
+        gain_t = min(1.0, dt / s[S_OBS_TC_T]) if s[S_OBS_TC_T] > 0.0 else 0.0
+        observer_step(xprev, x, uout, dt, gain_f, gain_t, s[S_LIM_F], s[S_LIM_T], hp, dist, obsw[:2, :NX])
     for k in range(NX):
         xprev[k] = x[k]
     flags[F_HAVE_PREV] = 1.0
@@ -742,6 +746,7 @@ class _Controller:
         sv[S_ZETA] = s.zeta
         sv[S_TOL] = s.newton_tol
         sv[S_OBS_TC] = s.observer_time_constant_s
+        sv[S_OBS_TC_T] = s.observer_torque_time_constant_s
         # Bounds keep a glitch from teaching the model absurd physics.
         sv[S_LIM_F] = 0.5 * hp[HP_M] * hp[HP_G]
         sv[S_LIM_T] = 0.5 * float(np.max(np.abs(ocp.model.limits.upper[:2])))

@@ -54,7 +54,8 @@ C_WC = 57  # collision weight w_c
 C_RS = 58  # collision radius r_s [m]
 C_W = 59  # state regularization weights, diagonal over x (12)
 C_WN = 71  # terminal multiple of the state regularization
-C_SIZE = 72
+C_YAWREL = 72  # 1: the yaw output is relative to the leader's
+C_SIZE = 73
 
 # Scratch needed by one residual evaluation beyond the (N+1) x 12 states.
 _SCRATCH = 12 + 12 + 4 + 4 + 4 + 4 + 24 + 12
@@ -121,6 +122,7 @@ def residual_into(si, x0, U, n_steps, scheme, sat, hp, cfg, dts, ref, dist, lgeo
     jac = ws[o + 40 : o + 64].reshape((4, 6))
     xd = ws[o + 64 : o + 76]
     j2 = 1 if scheme == L_L else 0
+    yaw_rel = cfg[C_YAWREL] != 0.0
     n_obst = obst.shape[1]
     wc = cfg[C_WC]
     rs2 = cfg[C_RS] * cfg[C_RS]
@@ -137,7 +139,7 @@ def residual_into(si, x0, U, n_steps, scheme, sat, hp, cfg, dts, ref, dist, lgeo
 
     # Eq. (22): terminal costate.
     cost = 0.0
-    output_frame(scheme, X[n_steps], FR[n_steps], hp, lgeo[si, 0, n_steps], lgeo[si, j2, n_steps], y, jac)
+    output_frame(scheme, yaw_rel, X[n_steps], FR[n_steps], hp, lgeo[si, 0, n_steps], lgeo[si, j2, n_steps], y, jac)
     error_into(scheme, y, yd[si, n_steps], e)
     for r in range(4):
         acc = 0.0
@@ -196,7 +198,7 @@ def residual_into(si, x0, U, n_steps, scheme, sat, hp, cfg, dts, ref, dist, lgeo
         if i == 0:
             break
         # Eq. (23), corrected: lambda_i from lambda_{i+1}.
-        output_frame(scheme, X[i], FR[i], hp, lgeo[si, 0, i], lgeo[si, j2, i], y, jac)
+        output_frame(scheme, yaw_rel, X[i], FR[i], hp, lgeo[si, 0, i], lgeo[si, j2, i], y, jac)
         error_into(scheme, y, yd[si, i], e)
         for r in range(4):
             acc = 0.0
@@ -267,6 +269,7 @@ class OCP:
     # entries must be zero, the formation outputs own them.
     state_weights: tuple[float, ...] = (0.0,) * NX
     terminal_state_scale: float = 1.0
+    yaw_relative: bool = False  # yaw output relative to the leader's (Eq. 10: absolute)
 
     def __post_init__(self) -> None:
         if self.scheme not in N_LEADERS:
@@ -320,6 +323,7 @@ class OCP:
         c[C_RS] = self.collision_radius_m
         c[C_W : C_W + NX] = self.state_weights
         c[C_WN] = self.terminal_state_scale
+        c[C_YAWREL] = 1.0 if self.yaw_relative else 0.0
         c.flags.writeable = False
         return c
 

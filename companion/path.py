@@ -1,0 +1,163 @@
+"""The virtual leader: a point moving along the scenario's path.
+
+The group leader flies the ``TRACK`` scheme against this point with the same
+controller as everyone else. The path is a polyline of waypoints (NED, m)
+whose corners are rounded by circular arcs, flown at a cruise speed that
+ramps up from rest and down to rest with a quintic smoothstep, so the
+virtual leader's acceleration is continuous. Its state is a full 12-state
+(level attitude, heading along the path or fixed, yaw rate on the arcs).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.state import NX
+
+
+@dataclass(frozen=True)
+class PathSpec:
+    """What a scenario says about the path."""
+
+    waypoints_m: tuple[tuple[float, float, float], ...]  # NED
+    speed_mps: float = 2.0
+    corner_radius_m: float = 10.0
+    ramp_s: float = 5.0  # time to reach cruise speed from rest (and to stop)
+    yaw_deg: float | None = None  # None: heading along the path
+
+    def __post_init__(self) -> None:
+        if len(self.waypoints_m) < 1:
+            raise ValueError("a path needs at least one waypoint")
+        for w in self.waypoints_m:
+            if len(w) != 3 or not all(math.isfinite(c) for c in w):
+                raise ValueError(f"waypoint {w} must be three finite numbers (north, east, down in m)")
+        if not (self.speed_mps > 0 and math.isfinite(self.speed_mps)):
+            raise ValueError(f"speed_mps must be > 0 (got {self.speed_mps})")
+        if not (self.corner_radius_m >= 0 and self.ramp_s >= 0):
+            raise ValueError("corner_radius_m and ramp_s must be >= 0")
+
+
+def _smoothstep(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+class VirtualLeader:
+    """``state(t)``: the virtual leader's 12-state at time t [s] (t = 0: the start)."""
+
+    def __init__(self, spec: PathSpec) -> None:
+        self.spec = spec
+        self._build_geometry()
+        self._build_timing()
+
+    def _build_geometry(self) -> None:
+        """Pieces (kind, length, data): lines and horizontal corner arcs."""
+        w = [np.array(p, dtype=float) for p in self.spec.waypoints_m]
+        pieces: list[tuple[str, float, tuple]] = []
+        if len(w) == 1:
+            self._pieces, self._length, self._start = [], 0.0, w[0]
+            return
+        # Trim each interior corner by the arc's tangent length.
+        starts = [w[0]]
+        ends = []
+        arcs = []
+        for i in range(1, len(w) - 1):
+            a, b, c = w[i - 1], w[i], w[i + 1]
+            d1 = (b - a)[:2]
+            d2 = (c - b)[:2]
+            n1, n2 = np.linalg.norm(d1), np.linalg.norm(d2)
+            r = self.spec.corner_radius_m
+            turn = math.atan2(d1[0] * d2[1] - d1[1] * d2[0], float(d1 @ d2)) if n1 > 0 and n2 > 0 else 0.0
+            tangent = r * math.tan(abs(turn) / 2) if r > 0 else 0.0
+            tangent = min(tangent, 0.49 * n1, 0.49 * n2)
+            if abs(turn) < 1e-9 or tangent <= 0:
+                ends.append(b)
+                starts.append(b)
+                arcs.append(None)
+                continue
+            u1, u2 = (b - a) / np.linalg.norm(b - a), (c - b) / np.linalg.norm(c - b)
+            p_in = b - u1 * tangent / max(np.linalg.norm(u1[:2]), 1e-12)
+            p_out = b + u2 * tangent / max(np.linalg.norm(u2[:2]), 1e-12)
+            radius = tangent / math.tan(abs(turn) / 2)
+            h1 = d1 / n1
+            starboard = np.array([-h1[1], h1[0]])  # the heading turned +90 deg in yaw (north -> east)
+            sign = 1.0 if turn > 0 else -1.0  # turn > 0: to starboard, yaw increasing
+            center = p_in[:2] + sign * starboard * radius
+            ends.append(p_in)
+            starts.append(p_out)
+            arcs.append((center, radius, p_in, p_out, turn))
+        ends.append(w[-1])
+        for i, (s0, e0) in enumerate(zip(starts, ends, strict=True)):
+            length = float(np.linalg.norm(e0 - s0))
+            if length > 0:
+                pieces.append(("line", length, (s0, (e0 - s0) / length)))
+            if i < len(arcs) and arcs[i] is not None:
+                center, radius, p_in, p_out, turn = arcs[i]
+                a0 = math.atan2(p_in[1] - center[1], p_in[0] - center[0])
+                arc_len = radius * abs(turn)
+                pieces.append(("arc", arc_len, (center, radius, a0, turn, p_in[2], p_out[2])))
+        self._pieces = pieces
+        self._length = sum(p[1] for p in pieces)
+        self._start = w[0]
+
+    def _build_timing(self) -> None:
+        """Distance along the path against time, from the smooth speed profile."""
+        v, ramp = self.spec.speed_mps, self.spec.ramp_s
+        length = self._length
+        if length <= 0.0:
+            self._t, self._s, self.duration_s = np.array([0.0, 1.0]), np.zeros(2), 0.0
+            return
+        cruise = max(length / v - ramp, 0.0)  # time at full speed after the two half-ramps
+        total = cruise + 2 * ramp if ramp > 0 else length / v
+        t = np.linspace(0.0, total, max(int(total / 0.01) + 2, 3))
+        speed = v * np.ones_like(t)
+        if ramp > 0:
+            speed *= _smoothstep(t / ramp) * _smoothstep((total - t) / ramp)
+        s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
+        s *= length / s[-1]  # the trapezoid rule's small deficit, so the path ends where it should
+        self._t, self._s, self.duration_s = t, s, float(total)
+
+    @property
+    def length_m(self) -> float:
+        return self._length
+
+    def _at_distance(self, s: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(position, unit tangent, curvature signed about +z) at arc length s."""
+        last = len(self._pieces) - 1
+        for k, (kind, length, data) in enumerate(self._pieces):
+            if s <= length or k == last:
+                s = min(max(s, 0.0), length)
+                if kind == "line":
+                    p0, d = data
+                    return p0 + d * s, d, 0.0
+                center, radius, a0, turn, z0, z1 = data
+                sign = 1.0 if turn > 0 else -1.0
+                ang = a0 + sign * s / radius
+                f = s / length if length > 0 else 0.0
+                pos = np.array(
+                    [center[0] + radius * math.cos(ang), center[1] + radius * math.sin(ang), z0 + f * (z1 - z0)]
+                )
+                tangent = sign * np.array([-math.sin(ang), math.cos(ang), 0.0])
+                tangent[2] = (z1 - z0) / length if length > 0 else 0.0
+                tangent /= np.linalg.norm(tangent)
+                return pos, tangent, sign / radius
+            s -= length
+        return self._start.copy(), np.array([1.0, 0.0, 0.0]), 0.0
+
+    def state(self, t: float) -> np.ndarray:
+        """The 12-state [p, v, 0, 0, yaw, 0, 0, yaw rate] at time t."""
+        x = np.zeros(NX)
+        s = float(np.interp(t, self._t, self._s))
+        speed = float(np.interp(t, self._t[1:], np.diff(self._s) / np.diff(self._t))) if self._length > 0 else 0.0
+        pos, tangent, curvature = self._at_distance(s)
+        x[0:3] = pos
+        x[3:6] = tangent * speed
+        if self.spec.yaw_deg is None:
+            x[8] = math.atan2(tangent[1], tangent[0])
+            x[11] = curvature * speed * math.hypot(tangent[0], tangent[1])
+        else:
+            x[8] = math.radians(self.spec.yaw_deg)
+        return x

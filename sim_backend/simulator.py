@@ -1,0 +1,344 @@
+"""The SITL: every helicopter of a scenario as a MAVLink vehicle over UDP.
+
+One process, one thread, one loop (``Simulator.run``); per step it
+
+1. sends each vehicle's telemetry due at simulated time t,
+2. receives: in **lockstep** until every vehicle that a companion flies
+   (armed, OFFBOARD) has sent its command for step t, or the wait times out
+   (a counted miss, the last command held); in **real time** until the
+   wall-clock end of the period (zero-order hold, deadline misses counted),
+3. applies the inputs (failsafe logic included) and integrates every plant
+   over the control period with its own RK4 substeps and its wind.
+
+Vehicle i listens on ``BIND:(base_port + sysid)``; ``--out`` endpoints get
+every vehicle's telemetry from that vehicle's own socket, so a ground station
+sees one system per helicopter. Runs with the same seed are identical, bit
+for bit, in the state log (lockstep with deterministic clients).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import selectors
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+import numpy as np
+
+from companion.core.params import HeliParams
+from companion.link import Address, udp_socket
+from companion.scenario import Scenario
+from sim_backend.vehicle import OFFBOARD, SimVehicle, VehicleOptions
+from sim_backend.wind import Wind
+
+MAX_DATAGRAMS_PER_PUMP = 256  # per socket: a flood cannot stall a step
+LOG_MAGIC = b"HFSTATE1\n"
+
+
+@dataclass(frozen=True)
+class SimOptions:
+    clock: str = "lockstep"  # or "realtime"
+    bind_host: str = "127.0.0.1"
+    base_port: int = 14560
+    outs: tuple[Address, ...] = ()
+    lockstep_timeout_s: float = 0.5  # wall seconds to wait for a command
+    start_gate: bool = False  # lockstep: hold t = 0 until every vehicle is OFFBOARD
+    start_timeout_s: float = 120.0  # ... for at most this long (wall)
+    failsafe_timeout_s: float = 0.3
+    seed: int | None = None  # overrides the scenario's
+    state_log: str | None = None
+    max_plant_step_s: float = 0.002
+
+    def __post_init__(self) -> None:
+        if self.clock not in ("lockstep", "realtime"):
+            raise ValueError(f"clock must be lockstep or realtime, got {self.clock!r}")
+        if not 0 < self.base_port < 65536 - 250:
+            raise ValueError(f"base port {self.base_port} leaves no room for the vehicles' ports")
+
+
+def draw_truth(nominal: HeliParams, pct: float, rng: np.random.Generator) -> HeliParams:
+    """A helicopter's truth parameters: mass, inertia tensor and drag each
+    scaled by a factor drawn from U(1 - pct/100, 1 + pct/100)."""
+    if pct <= 0:
+        return nominal
+    a = pct / 100.0
+    m, i, c = rng.uniform(1 - a, 1 + a, 3)
+    drag = tuple(c * v for v in nominal.drag_nspm)
+    return nominal.perturbed(m, i, drag_nspm=drag)
+
+
+class StateLog:
+    """Every step's time and every vehicle's state and input, float64,
+    appended and flushed as it goes (a killed run keeps what it wrote)."""
+
+    def __init__(self, path: str | Path, sysids: tuple[int, ...], meta: dict) -> None:
+        self.path = Path(path)
+        self._f: BinaryIO = self.path.open("wb")
+        header = json.dumps({"sysids": list(sysids), "fields": "t, then per vehicle x[12] u[4]", **meta})
+        self._f.write(LOG_MAGIC + header.encode() + b"\n")
+        self._n = len(sysids)
+
+    def write(self, t: float, vehicles: list[SimVehicle]) -> None:
+        rec = np.empty(1 + 16 * self._n)
+        rec[0] = t
+        for k, v in enumerate(vehicles):
+            rec[1 + 16 * k : 13 + 16 * k] = v.plant.x
+            rec[13 + 16 * k : 17 + 16 * k] = v.applied
+        self._f.write(rec.tobytes())
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_state_log(path: str | Path) -> tuple[dict, np.ndarray]:
+    """(header, records (steps, 1 + 16 n)) of a state log."""
+    data = Path(path).read_bytes()
+    if not data.startswith(LOG_MAGIC):
+        raise ValueError(f"{path}: not a heliform state log")
+    end = data.index(b"\n", len(LOG_MAGIC))
+    header = json.loads(data[len(LOG_MAGIC) : end])
+    width = 1 + 16 * len(header["sysids"])
+    body = data[end + 1 :]
+    n = len(body) // (8 * width)
+    return header, np.frombuffer(body[: n * width * 8], dtype=np.float64).reshape(n, width)
+
+
+class Simulator:
+    """Build the vehicles of a scenario and fly them (``run``)."""
+
+    def __init__(self, scenario: Scenario, options: SimOptions | None = None) -> None:
+        self.scenario = scenario
+        self.options = options or SimOptions()
+        opts = self.options
+        seed = scenario.seed if opts.seed is None else opts.seed
+        params_seq, wind_seq = np.random.SeedSequence(seed).spawn(2)
+        params_rng = np.random.default_rng(params_seq)
+        self.dt = 1.0 / scenario.control_rate_hz
+        self.t = 0.0
+        self.step_index = 0
+        self.counters: Counter[str] = Counter()
+        self.vehicles: list[SimVehicle] = []
+        self._selector = selectors.DefaultSelector()
+        vopts_common = {
+            "home": scenario.home,
+            "ground_down_m": scenario.ground_down_m,
+            "wall_epoch_us": int(time.time() * 1e6),
+        }
+        try:
+            for spec in scenario.vehicles:
+                pct = (
+                    scenario.uncertainty_leader_pct
+                    if spec.sysid == scenario.group_leader
+                    else scenario.uncertainty_followers_pct
+                )
+                truth = draw_truth(scenario.params, pct, params_rng)
+                sock = udp_socket((opts.bind_host, opts.base_port + spec.sysid))
+                vopts = VehicleOptions(failsafe_timeout_s=opts.failsafe_timeout_s, **vopts_common)
+                v = SimVehicle(
+                    spec.sysid,
+                    truth,
+                    scenario.params,
+                    spec.initial_state(scenario.params),
+                    spec.start == "air",
+                    sock,
+                    list(opts.outs),
+                    vopts,
+                )
+                self.vehicles.append(v)
+                self._selector.register(sock, selectors.EVENT_READ, v)
+        except Exception:
+            self.close()
+            raise
+        sysids = scenario.sysids
+        gust_on = (
+            [s in scenario.targets(scenario.gust.targets) for s in sysids] if scenario.gust else [False] * len(sysids)
+        )
+        turb_on = [s in scenario.targets(scenario.turbulence.targets) for s in sysids]
+        self.wind = Wind(
+            len(sysids), scenario.gust, gust_on, scenario.turbulence, turb_on, np.random.default_rng(wind_seq)
+        )
+        self.log = None
+        if opts.state_log:
+            self.log = StateLog(opts.state_log, sysids, {"seed": seed, "dt": self.dt, "scenario": scenario.name})
+        self._stop = threading.Event()
+        self._gate_open = not (opts.start_gate and opts.clock == "lockstep")
+        self.wall_start = time.monotonic()
+        self.wall_flying = 0.0  # wall seconds spent after the start gate opened
+
+    # ------------------------------------------------------------ receiving
+
+    def _pump(self, timeout: float) -> int:
+        """Handle what arrives within ``timeout`` s (0: only what is there)."""
+        handled = 0
+        for key, _ in self._selector.select(timeout=max(timeout, 0.0)):
+            sock, vehicle = key.fileobj, key.data
+            for _ in range(MAX_DATAGRAMS_PER_PUMP):
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:  # e.g. ICMP port unreachable from a peer that left
+                    self.counters["rx_errors"] += 1
+                    break
+                vehicle.handle(data, addr, self.t)
+                handled += 1
+            else:
+                self.counters["pump_caps_hit"] += 1
+        return handled
+
+    # ------------------------------------------------------------ stepping
+
+    def _physics(self) -> None:
+        forces = self.wind.forces()
+        for i, v in enumerate(self.vehicles):
+            v.control(self.t, self.dt)
+            v.step(self.dt, forces[i])
+        self.wind.advance(self.dt)
+        self.step_index += 1
+        self.t = self.step_index * self.dt
+        if self.log is not None:
+            self.log.write(self.t, self.vehicles)
+
+    def _lockstep_step(self) -> None:
+        t_us = round(self.t * 1e6)
+        clock = None if self._gate_open else time.monotonic() - self.wall_start
+        for v in self.vehicles:
+            v.telemetry(self.t, clock)
+        deadline = time.monotonic() + self.options.lockstep_timeout_s
+        self._pump(0.0)
+        waiting = [v for v in self.vehicles if v.awaiting(t_us)]
+        while waiting:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                for v in waiting:
+                    v.counters["lockstep_misses"] += 1
+                break
+            self._pump(remaining)
+            waiting = [v for v in waiting if v.awaiting(t_us)]
+        if not self._gate_open:
+            timed_out = time.monotonic() - self.wall_start > self.options.start_timeout_s
+            if all(v.mode == OFFBOARD for v in self.vehicles) or timed_out:
+                self._gate_open = True
+                self._gate_wall = time.monotonic()
+                self.counters["start_gate_timeouts"] += int(timed_out)
+                for v in self.vehicles:
+                    v.restart_streams()
+                return  # the first step's telemetry goes out on the simulated clock
+            self._pump(self.dt)  # hold t = 0: telemetry keeps flowing at ~the control rate
+            return
+        self._physics()
+
+    def _realtime_step(self) -> None:
+        now = time.monotonic()
+        target = self._rt_origin + self.step_index * self.dt
+        if now > target + self.dt:
+            self.counters["deadline_misses"] += 1
+            if now > target + 10 * self.dt:  # far behind: drop the backlog instead of racing to catch up
+                self._rt_origin = now - self.step_index * self.dt
+        self._physics()
+        for v in self.vehicles:
+            v.telemetry(self.t)
+        end = self._rt_origin + self.step_index * self.dt
+        while True:
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                break
+            self._pump(remaining)
+
+    def run(self, duration_s: float | None = None, on_step=None) -> dict:
+        """Fly until ``duration_s`` simulated seconds (None: until ``stop``).
+        ``on_step(sim)`` is called after each step (progress, tests)."""
+        self.wall_start = time.monotonic()
+        self._gate_wall = self.wall_start if self._gate_open else None
+        self._rt_origin = time.monotonic() - self.t
+        realtime = self.options.clock == "realtime"
+        if realtime:
+            for v in self.vehicles:
+                v.telemetry(self.t)
+        try:
+            while not self._stop.is_set():
+                if duration_s is not None and self.t >= duration_s - 1e-9:
+                    break
+                if realtime:
+                    self._realtime_step()
+                else:
+                    self._lockstep_step()
+                if on_step is not None:
+                    on_step(self)
+                if self.log is not None and self.step_index % 100 == 0:
+                    self.log.flush()
+        finally:
+            if self.log is not None:
+                self.log.flush()
+        return self.summary()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def summary(self) -> dict:
+        wall = time.monotonic() - self.wall_start
+        flying = time.monotonic() - self._gate_wall if self._gate_wall is not None else 0.0
+        per_vehicle = {}
+        for v in self.vehicles:
+            c = Counter(v.counters)
+            c.update(v.codec.counters)
+            per_vehicle[v.sysid] = dict(c)
+        return {
+            "clock": self.options.clock,
+            "sim_time_s": self.t,
+            "wall_time_s": wall,
+            "sim_to_wall": self.t / flying if flying > 0 else math.nan,
+            "steps": self.step_index,
+            "counters": dict(self.counters),
+            "vehicles": per_vehicle,
+        }
+
+    def close(self) -> None:
+        for v in self.vehicles:
+            with contextlib.suppress(KeyError, ValueError):
+                self._selector.unregister(v.sock)
+            v.sock.close()
+        self._selector.close()
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+    def ports(self) -> dict[int, int]:
+        return {v.sysid: self.options.base_port + v.sysid for v in self.vehicles}
+
+
+class SimulatorThread:
+    """Run a simulator in a background thread (tests, tools): ``with
+    SimulatorThread(sim) as st: ...``; the loop stops and sockets close on exit."""
+
+    def __init__(self, sim: Simulator, duration_s: float | None = None) -> None:
+        self.sim = sim
+        self.summary: dict | None = None
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, args=(duration_s,), daemon=True)
+
+    def _run(self, duration_s: float | None) -> None:
+        try:
+            self.summary = self.sim.run(duration_s)
+        except BaseException as exc:
+            self.error = exc
+
+    def __enter__(self) -> SimulatorThread:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.sim.stop()
+        self._thread.join(timeout=10)
+        self.sim.close()
+        if self.error is not None and exc[0] is None:
+            raise self.error

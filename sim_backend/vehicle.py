@@ -1,0 +1,639 @@
+"""One simulated helicopter as a MAVLink vehicle: what it sends and accepts.
+
+The vehicle is the "autopilot plus physics" of one Ikarus ECO: system id N,
+component 1 (``MAV_COMP_ID_AUTOPILOT1``), its own UDP socket. Wire types are
+translated to domain values here and nowhere else (docs/sitl.md lists every
+message, rate and unit; docs/actuators.md the actuator mapping).
+
+Modes (HEARTBEAT custom_mode, set with MAV_CMD_DO_SET_MODE):
+
+* ``STANDBY`` (0): disarmed, rotors off;
+* ``HOVER_HOLD`` (1): the built-in position hold (``hoverhold.py``); the
+  failsafe, and where an air start begins;
+* ``OFFBOARD`` (2): the companion's SET_ACTUATOR_CONTROL_TARGET drives the rotors;
+* ``LAND`` (3): hover-hold descending at 0.5 m/s, disarming on the ground.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import traceback
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.core.params import HeliParams
+from companion.link import Address, Codec, mav
+from sim_backend.hoverhold import HoverHold
+from sim_backend.plant import Plant
+
+STANDBY, HOVER_HOLD, OFFBOARD, LAND = 0, 1, 2, 3
+MODE_NAMES = {STANDBY: "STANDBY", HOVER_HOLD: "HOVER_HOLD", OFFBOARD: "OFFBOARD", LAND: "LAND"}
+LAND_SPEED_MPS = 0.5
+FORCE_DISARM = 21196  # MAVLink's magic number for a forced disarm
+PEER_TIMEOUT_S = 10.0  # a peer not heard for this long gets no more telemetry
+MAX_PEERS = 8
+
+# Default stream rates [Hz]: to peers (the companion and anyone else that
+# talks to the vehicle's port) and to the --out endpoints (ground stations).
+PEER_RATES = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "ATTITUDE": 100.0,
+    "LOCAL_POSITION_NED": 100.0,
+    "ATTITUDE_QUATERNION": 10.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "ACTUATOR_CONTROL_TARGET": 10.0,
+}
+OUT_RATES = {
+    "HEARTBEAT": 1.0,
+    "SYS_STATUS": 1.0,
+    "SYSTEM_TIME": 1.0,
+    "ATTITUDE": 10.0,
+    "LOCAL_POSITION_NED": 10.0,
+    "ATTITUDE_QUATERNION": 4.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "ACTUATOR_CONTROL_TARGET": 4.0,
+}
+MSG_IDS = {
+    "HEARTBEAT": mav.MAVLINK_MSG_ID_HEARTBEAT,
+    "SYS_STATUS": mav.MAVLINK_MSG_ID_SYS_STATUS,
+    "SYSTEM_TIME": mav.MAVLINK_MSG_ID_SYSTEM_TIME,
+    "ATTITUDE": mav.MAVLINK_MSG_ID_ATTITUDE,
+    "LOCAL_POSITION_NED": mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+    "ATTITUDE_QUATERNION": mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+    "GLOBAL_POSITION_INT": mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+    "ACTUATOR_CONTROL_TARGET": mav.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
+    "ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY,
+    "AUTOPILOT_VERSION": mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+}
+MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
+EARTH_RADIUS_M = 6_378_137.0
+_REPORTED: set[str] = set()
+
+
+def controls_to_input(controls, params: HeliParams) -> tuple[np.ndarray, bool]:
+    """Normalized actuator controls -> u [M_phi, M_theta, T_M, T_T] and
+    whether anything was saturated (docs/actuators.md).
+
+    controls[0] roll, [1] pitch, [2] yaw (tail), in [-1, 1] over each input's
+    limits (centre + c * half-width); controls[3] throttle in [0, 1] over the
+    main-thrust limits. Plain floats: this runs per vehicle per step.
+    """
+    lim = params.limits
+    saturated = False
+    u = np.empty(4)
+    for j, (c, (lo, hi)) in enumerate(
+        (
+            (controls[0], lim.roll_moment_nm),
+            (controls[1], lim.pitch_moment_nm),
+            (controls[3], lim.main_thrust_n),
+            (controls[2], lim.tail_thrust_n),
+        )
+    ):
+        c = float(c)
+        floor = 0.0 if j == 2 else -1.0
+        if c < floor or c > 1.0:
+            saturated = True
+            c = min(max(c, floor), 1.0)
+        u[j] = lo + c * (hi - lo) if j == 2 else 0.5 * (hi + lo) + c * 0.5 * (hi - lo)
+    return u, saturated
+
+
+def input_to_controls(u: np.ndarray, params: HeliParams) -> np.ndarray:
+    """The inverse of ``controls_to_input`` (8 floats, unused ones 0)."""
+    lo, hi = params.limits.lower, params.limits.upper
+    out = np.zeros(8)
+    n = (np.asarray(u, dtype=float) - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
+    out[0], out[1], out[2] = n[0], n[1], n[3]
+    out[3] = (u[2] - lo[2]) / (hi[2] - lo[2])
+    return out
+
+
+def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+@dataclass
+class Streams:
+    """Per-message intervals [s] (0: off) and when each is next due."""
+
+    rates_hz: dict[str, float]
+    interval: dict[str, float] = field(default_factory=dict)
+    due: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, hz in self.rates_hz.items():
+            self.interval[name] = 1.0 / hz if hz > 0 else 0.0
+            self.due[name] = 0.0
+        self._earliest = 0.0
+
+    def set_interval(self, name: str, seconds: float) -> None:
+        self.interval[name] = seconds
+        self.due[name] = 0.0
+        self._earliest = 0.0
+
+    def reset_default(self, name: str) -> None:
+        hz = self.rates_hz.get(name, 0.0)
+        self.set_interval(name, 1.0 / hz if hz > 0 else 0.0)
+
+    def take_due(self, t: float) -> list[str]:
+        eps = 1e-9
+        if t + eps < self._earliest:
+            return []
+        out = []
+        earliest = math.inf
+        due = self.due
+        for name, iv in self.interval.items():
+            if iv <= 0:
+                continue
+            d = due[name]
+            if t + eps >= d:
+                out.append(name)
+                # Stay on the grid of the interval (no drift from late steps).
+                d = due[name] = max(d + iv, t + iv - eps) if d > 0 else t + iv
+            earliest = min(earliest, d)
+        self._earliest = earliest
+        return out
+
+
+@dataclass
+class VehicleOptions:
+    failsafe_timeout_s: float = 0.3
+    home: tuple[float, float, float] = (53.5232, -113.5263, 668.0)
+    ground_down_m: float = 0.0
+    wall_epoch_us: int = 0  # SYSTEM_TIME's Unix time at simulated t = 0
+
+
+class SimVehicle:
+    """One helicopter: plant, autopilot modes, and its MAVLink endpoint."""
+
+    def __init__(
+        self,
+        sysid: int,
+        truth: HeliParams,
+        nominal: HeliParams,
+        x0: np.ndarray,
+        airborne: bool,
+        sock: socket.socket,
+        outs: list[Address],
+        options: VehicleOptions,
+    ) -> None:
+        self.sysid = sysid
+        self.truth = truth
+        self.nominal = nominal
+        self.options = options
+        self.plant = Plant(truth, x0, options.ground_down_m)
+        self.hoverhold = HoverHold(nominal)
+        self.codec = Codec(sysid, mav.MAV_COMP_ID_AUTOPILOT1)
+        self.sock = sock
+        self.outs = list(outs)
+        self._out_addrs = {a.sockaddr for a in outs}
+        self.peers: dict[tuple[str, int], float] = {}
+        self.peer_streams = Streams(dict(PEER_RATES))
+        self.out_streams = Streams(dict(OUT_RATES))
+        self.counters: Counter[str] = Counter()
+        self.armed = airborne
+        self.mode = HOVER_HOLD if airborne else STANDBY
+        self.failsafe = False
+        self.hold = np.array([x0[0], x0[1], x0[2], x0[8]], dtype=float)
+        self.command = nominal.hover_input.copy()
+        self.command_stamp_us = -1
+        self.command_rx_t = -math.inf
+        self.applied = np.zeros(4) if not airborne else nominal.hover_input.copy()
+        self.texts: deque[tuple[int, str]] = deque(maxlen=32)
+        self.t = 0.0
+
+    # ------------------------------------------------------------ physics
+
+    def control(self, t: float, dt: float) -> np.ndarray:
+        """The input this step, after the failsafe logic."""
+        if self.armed and self.mode == OFFBOARD and t - self.command_rx_t > self.options.failsafe_timeout_s + 1e-9:
+            self.failsafe = True
+            self._enter(HOVER_HOLD)
+            self.counters["failsafe_entries"] += 1
+            self.text(
+                mav.MAV_SEVERITY_WARNING, f"failsafe: no commands for {self.options.failsafe_timeout_s:g} s, hover-hold"
+            )
+        if not self.armed:
+            u = np.zeros(4)
+        elif self.mode == OFFBOARD:
+            u = self.command
+        else:
+            if self.mode == LAND:
+                self.hold[2] = min(self.hold[2] + LAND_SPEED_MPS * dt, self.options.ground_down_m + 0.5)
+            u = self.hoverhold.command(self.plant.x, self.hold, dt)
+        self.applied = np.asarray(u, dtype=float)
+        return self.applied
+
+    def step(self, dt: float, disturbance: np.ndarray) -> None:
+        """Integrate over dt under ``disturbance`` [F_I (3), tau_B (3)]."""
+        self.plant.step(self.applied, dt, disturbance)
+        self.t += dt
+        if self.mode == LAND and self.plant.on_ground and self.armed:
+            self.armed = False
+            self.mode = STANDBY
+            self.text(mav.MAV_SEVERITY_INFO, "landed, disarmed")
+
+    def awaiting(self, t_us: int) -> bool:
+        """Lockstep: does this vehicle still wait for its command of step t?"""
+        return self.armed and self.mode == OFFBOARD and self.command_stamp_us < t_us
+
+    # ------------------------------------------------------------ modes
+
+    def _enter(self, mode: int) -> None:
+        x = self.plant.x
+        if mode in (HOVER_HOLD, LAND) and self.mode not in (HOVER_HOLD, LAND):
+            self.hold = np.array([x[0], x[1], x[2], x[8]], dtype=float)
+            self.hoverhold.reset()
+        self.mode = mode
+
+    def text(self, severity: int, message: str) -> None:
+        """Queue a STATUSTEXT (MAVLink carries 50 characters)."""
+        self.texts.append((severity, message[:50]))
+
+    # ------------------------------------------------------------ input
+
+    def handle(self, data: bytes, addr: tuple[str, int], t: float) -> None:
+        """One datagram from ``addr``; anything invalid is counted, never raised."""
+        for msg in self.codec.decode(data):
+            if addr not in self._out_addrs:
+                if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+                    oldest = min(self.peers, key=self.peers.__getitem__)
+                    del self.peers[oldest]
+                self.peers[addr] = t
+            try:
+                self._dispatch(msg, addr, t)
+            except (ValueError, TypeError, OverflowError):
+                self.counters["rejected_fields"] += 1  # a valid frame with unusable values
+            except Exception:
+                self.counters["internal_errors"] += 1
+                kind = msg.get_type()
+                if kind not in _REPORTED:
+                    _REPORTED.add(kind)
+                    traceback.print_exc()
+
+    def _dispatch(self, msg, addr: tuple[str, int], t: float) -> None:
+        kind = msg.get_type()
+        if kind == "SET_ACTUATOR_CONTROL_TARGET":
+            self._actuators(msg, t)
+        elif kind == "COMMAND_LONG":
+            self._command(msg, addr)
+        elif kind == "PARAM_REQUEST_LIST":
+            if self._for_me(msg):
+                for i in range(len(self._params())):
+                    self._send_param(i, addr)
+        elif kind == "PARAM_REQUEST_READ":
+            if self._for_me(msg):
+                self._param_read(msg, addr)
+        elif kind == "PARAM_SET":
+            if self._for_me(msg):
+                self._param_set(msg, addr)
+        elif kind == "TIMESYNC":
+            if msg.tc1 == 0:
+                self.send_to(mav.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1), addr)
+        elif kind == "MISSION_REQUEST_LIST":
+            if self._for_me(msg):
+                self.send_to(
+                    mav.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, 0, 0), addr
+                )
+        elif kind == "HEARTBEAT":
+            pass
+        else:
+            self.counters["ignored_messages"] += 1
+
+    def _for_me(self, msg) -> bool:
+        if msg.target_system not in (0, self.sysid):
+            self.counters["wrong_target"] += 1
+            return False
+        return True
+
+    def _actuators(self, msg, t: float) -> None:
+        if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
+            self.counters["wrong_target"] += 1
+            return
+        if msg.group_mlx != 0:
+            self.counters["rejected_group"] += 1
+            return
+        controls = msg.controls
+        if not all(math.isfinite(c) for c in controls[:4]):
+            self.counters["rejected_nonfinite"] += 1
+            return
+        u, saturated = controls_to_input(controls, self.nominal)
+        if saturated:
+            self.counters["saturated"] += 1
+        self.command = u
+        self.command_stamp_us = int(msg.time_usec)
+        self.command_rx_t = t
+        self.counters["actuator_commands"] += 1
+        if self.failsafe and self.armed:
+            self.failsafe = False
+            self.mode = OFFBOARD
+            self.text(mav.MAV_SEVERITY_NOTICE, "actuator commands back: offboard")
+
+    def _command(self, msg, addr: tuple[str, int]) -> None:
+        if msg.target_system != self.sysid:
+            self.counters["wrong_target"] += 1
+            return
+        cmd = msg.command
+        result = mav.MAV_RESULT_ACCEPTED
+        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            if p[0] == 1.0:
+                self.armed = True
+                if self.mode == STANDBY:
+                    self._enter(HOVER_HOLD)
+            elif p[0] == 0.0:
+                airborne = not self.plant.on_ground
+                if airborne and int(p[1]) != FORCE_DISARM:
+                    result = mav.MAV_RESULT_DENIED
+                    self.text(mav.MAV_SEVERITY_WARNING, "disarm refused in flight (force: 21196)")
+                else:
+                    self.armed = False
+                    self.mode = STANDBY
+                    self.failsafe = False
+            else:
+                result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_DO_SET_MODE:
+            custom = int(p[1]) if math.isfinite(p[1]) else -1
+            if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or custom not in MODE_NAMES:
+                result = mav.MAV_RESULT_DENIED
+            elif custom == OFFBOARD and not self.armed:
+                result = mav.MAV_RESULT_DENIED
+                self.text(mav.MAV_SEVERITY_WARNING, "offboard refused: not armed")
+            elif custom == OFFBOARD and self.t - self.command_rx_t > self.options.failsafe_timeout_s:
+                result = mav.MAV_RESULT_DENIED
+                self.text(mav.MAV_SEVERITY_WARNING, "offboard refused: no actuator commands streaming")
+            elif custom == STANDBY and self.armed:
+                result = mav.MAV_RESULT_DENIED
+            else:
+                self.failsafe = False
+                self._enter(custom)
+        elif cmd == mav.MAV_CMD_NAV_LAND:
+            if self.armed:
+                self.failsafe = False
+                self._enter(LAND)
+            else:
+                result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
+            if self.armed:
+                self._enter(HOVER_HOLD)
+                height = p[6] if math.isfinite(p[6]) and p[6] > 0 else 5.0
+                self.hold[2] = self.options.ground_down_m - height
+            else:
+                result = mav.MAV_RESULT_DENIED
+        elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            result = self._set_interval(int(p[0]), p[1], addr)
+        elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
+            name = MSG_NAMES.get(int(p[0]))
+            if name is None:
+                result = mav.MAV_RESULT_UNSUPPORTED
+            else:
+                self.send_to(self._build(name), addr)
+        elif cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self.send_to(self._build("AUTOPILOT_VERSION"), addr)
+        else:
+            result = mav.MAV_RESULT_UNSUPPORTED
+        self.send_to(
+            mav.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), addr
+        )
+
+    def _set_interval(self, msg_id: int, interval_us: float, addr: tuple[str, int]) -> int:
+        name = MSG_NAMES.get(msg_id)
+        if name is None or name == "AUTOPILOT_VERSION" or not math.isfinite(interval_us):
+            return mav.MAV_RESULT_UNSUPPORTED
+        streams = self.out_streams if addr in self._out_addrs else self.peer_streams
+        if interval_us == 0:
+            streams.reset_default(name)
+        elif interval_us < 0:
+            streams.set_interval(name, 0.0)
+        else:
+            streams.set_interval(name, max(interval_us * 1e-6, 0.001))
+        return mav.MAV_RESULT_ACCEPTED
+
+    # ------------------------------------------------------------ parameters
+
+    def _params(self) -> list[tuple[str, float, bool]]:
+        """(name, value, writable): a short list, enough for MAVProxy and QGC."""
+        t = self.truth
+        return [
+            ("SIM_MASS_KG", t.mass_kg, False),
+            ("SIM_IXX", t.inertia[0, 0], False),
+            ("SIM_IYY", t.inertia[1, 1], False),
+            ("SIM_IZZ", t.inertia[2, 2], False),
+            ("FS_TIMEOUT_S", self.options.failsafe_timeout_s, True),
+            ("SYSID_THISMAV", float(self.sysid), False),
+        ]
+
+    def _send_param(self, index: int, addr: tuple[str, int]) -> None:
+        params = self._params()
+        name, value, _ = params[index]
+        self.send_to(
+            mav.MAVLink_param_value_message(name.encode(), float(value), mav.MAV_PARAM_TYPE_REAL32, len(params), index),
+            addr,
+        )
+
+    def _param_read(self, msg, addr: tuple[str, int]) -> None:
+        params = self._params()
+        name = _param_name(msg.param_id)
+        for i, (n, _, _) in enumerate(params):
+            if (msg.param_index >= 0 and i == msg.param_index) or (msg.param_index < 0 and n == name):
+                self._send_param(i, addr)
+                return
+        self.counters["unknown_param"] += 1
+
+    def _param_set(self, msg, addr: tuple[str, int]) -> None:
+        name = _param_name(msg.param_id)
+        for i, (n, _, writable) in enumerate(self._params()):
+            if n == name:
+                if (
+                    writable
+                    and n == "FS_TIMEOUT_S"
+                    and math.isfinite(msg.param_value)
+                    and 0.05 <= msg.param_value <= 10
+                ):
+                    self.options.failsafe_timeout_s = float(msg.param_value)
+                else:
+                    self.counters["rejected_param_set"] += 1
+                self._send_param(i, addr)
+                return
+        self.counters["unknown_param"] += 1
+
+    # ------------------------------------------------------------ output
+
+    def send_to(self, msg, addr: tuple[str, int]) -> None:
+        try:
+            self.sock.sendto(self.codec.encode(msg), addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def restart_streams(self) -> None:
+        """Every stream due now (the stream clock jumped, e.g. a start gate opened)."""
+        for streams in (self.peer_streams, self.out_streams):
+            for name in streams.due:
+                streams.set_interval(name, streams.interval[name])
+
+    def telemetry(self, t: float, stream_clock: float | None = None) -> None:
+        """Send the state at simulated time t: every stream due at
+        ``stream_clock`` (default t; wall time while the start gate holds t),
+        and the queued STATUSTEXTs."""
+        self.t = t
+        clock = t if stream_clock is None else stream_clock
+        self._x_list = self.plant.x.tolist()
+        for addr in [a for a, heard in self.peers.items() if t - heard > PEER_TIMEOUT_S]:
+            del self.peers[addr]
+        built: dict[str, bytes] = {}
+        peers = list(self.peers)
+        for streams, dests in ((self.peer_streams, peers), (self.out_streams, [a.sockaddr for a in self.outs])):
+            due = streams.take_due(clock)
+            if not dests or not due:
+                continue
+            frames = []
+            for name in due:
+                data = built.get(name)
+                if data is None:
+                    data = built[name] = self._frame(name)
+                frames.append(data)
+            # One datagram per destination and step: MAVLink frames may share
+            # a UDP datagram, and it halves the syscalls at 100 Hz.
+            data = b"".join(frames)
+            for d in dests:
+                try:
+                    self.sock.sendto(data, d)
+                except OSError:
+                    self.counters["tx_errors"] += 1
+        while self.texts:
+            severity, text = self.texts.popleft()
+            data = self.codec.encode(mav.MAVLink_statustext_message(severity, text.encode()))
+            for d in peers + [a.sockaddr for a in self.outs]:
+                try:
+                    self.sock.sendto(data, d)
+                except OSError:
+                    self.counters["tx_errors"] += 1
+
+    def _frame(self, name: str) -> bytes:
+        """The encoded stream message; the two sent at the control rate take
+        the fast path (byte-identical to pymavlink's, tested)."""
+        if name == "ATTITUDE" or name == "LOCAL_POSITION_NED":
+            ms = round(self.t * 1000.0)
+            x = self._x_list
+            if name == "ATTITUDE":
+                return self.codec.encode_scalars(mav.MAVLink_attitude_message, ms, *x[6:12])
+            return self.codec.encode_scalars(mav.MAVLink_local_position_ned_message, ms, *x[0:6])
+        return self.codec.encode(self._build(name))
+
+    def _build(self, name: str):
+        x = self.plant.x
+        ms = round(self.t * 1000.0)
+        us = round(self.t * 1e6)
+        if name == "HEARTBEAT":
+            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            if self.armed:
+                base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+            status = (
+                mav.MAV_STATE_CRITICAL
+                if self.failsafe
+                else mav.MAV_STATE_ACTIVE
+                if self.armed
+                else mav.MAV_STATE_STANDBY
+            )
+            return mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_HELICOPTER, mav.MAV_AUTOPILOT_GENERIC, base, self.mode, status, 3
+            )
+        if name == "ATTITUDE":
+            return mav.MAVLink_attitude_message(ms, *x[6:12].tolist())
+        if name == "LOCAL_POSITION_NED":
+            return mav.MAVLink_local_position_ned_message(ms, *x[0:6].tolist())
+        if name == "ATTITUDE_QUATERNION":
+            q = euler_to_quaternion(x[6], x[7], x[8])
+            return mav.MAVLink_attitude_quaternion_message(ms, *q, x[9], x[10], x[11], [0.0] * 4)
+        if name == "ODOMETRY":
+            q = euler_to_quaternion(x[6], x[7], x[8])
+            r = _rotation_t(x)  # body velocities: ODOMETRY's twist is in the child (body) frame
+            v_body = r @ x[3:6]
+            nan21 = [math.nan] + [0.0] * 20
+            return mav.MAVLink_odometry_message(
+                us,
+                mav.MAV_FRAME_LOCAL_NED,
+                mav.MAV_FRAME_BODY_FRD,
+                x[0],
+                x[1],
+                x[2],
+                q,
+                *v_body,
+                x[9],
+                x[10],
+                x[11],
+                nan21,
+                nan21,
+                0,
+                mav.MAV_ESTIMATOR_TYPE_NAIVE,
+                100,
+            )
+        if name == "GLOBAL_POSITION_INT":
+            lat0, lon0, alt0 = self.options.home
+            lat = lat0 + math.degrees(x[0] / EARTH_RADIUS_M)
+            lon = lon0 + math.degrees(x[1] / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+            hdg = round(math.degrees(x[8]) % 360.0 * 100) % 36000
+            return mav.MAVLink_global_position_int_message(
+                ms,
+                round(lat * 1e7),
+                round(lon * 1e7),
+                round((alt0 - x[2]) * 1000),
+                round((self.options.ground_down_m - x[2]) * 1000),
+                _i16(x[3] * 100),
+                _i16(x[4] * 100),
+                _i16(x[5] * 100),
+                hdg,
+            )
+        if name == "SYS_STATUS":
+            present = (
+                mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+                | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+                | mav.MAV_SYS_STATUS_SENSOR_GPS
+                | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+            )
+            errors = sum(self.codec.counters[k] for k in ("bad_crc", "unknown_id", "truncated", "malformed"))
+            rx = max(self.codec.counters["rx_datagrams"], 1)
+            drop = min(int(10000 * errors / rx), 10000)
+            return mav.MAVLink_sys_status_message(
+                present, present, present, 100, 16800, -1, -1, drop, min(errors, 65535), 0, 0, 0, 0
+            )
+        if name == "SYSTEM_TIME":
+            return mav.MAVLink_system_time_message(self.options.wall_epoch_us + us, ms)
+        if name == "ACTUATOR_CONTROL_TARGET":
+            return mav.MAVLink_actuator_control_target_message(us, 0, input_to_controls(self.applied, self.nominal))
+        if name == "AUTOPILOT_VERSION":
+            # SET_ACTUATOR_TARGET (32) is no longer named in pymavlink's dialect.
+            caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | 32 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            return mav.MAVLink_autopilot_version_message(
+                caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid
+            )
+        raise KeyError(name)
+
+
+def _i16(v: float) -> int:
+    return int(min(max(round(v), -32768), 32767))
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", "replace")
+    return str(raw).rstrip("\x00")
+
+
+def _rotation_t(x: np.ndarray) -> np.ndarray:
+    from companion.core.dynamics import rotation
+
+    return rotation(x[6], x[7], x[8]).T
