@@ -87,6 +87,7 @@ _FAST_DECODE = {
         mavlink2.MAVLink_attitude_message,
         mavlink2.MAVLink_local_position_ned_message,
         mavlink2.MAVLink_set_actuator_control_target_message,
+        mavlink2.MAVLink_odometry_message,
     )
 }
 

@@ -102,6 +102,9 @@ class VirtualLeader:
         self._pieces = pieces
         self._length = sum(p[1] for p in pieces)
         self._start = w[0]
+        self._lengths = np.array([p[1] for p in pieces])
+        self._ends = np.cumsum(self._lengths)
+        self._begins = self._ends - self._lengths
 
     def _build_timing(self) -> None:
         """Distance along the path against time, from the smooth speed profile."""
@@ -109,6 +112,7 @@ class VirtualLeader:
         length = self._length
         if length <= 0.0:
             self._t, self._s, self.duration_s = np.array([0.0, 1.0]), np.zeros(2), 0.0
+            self._speed = np.zeros(1)
             return
         cruise = max(length / v - ramp, 0.0)  # time at full speed after the two half-ramps
         total = cruise + 2 * ramp if ramp > 0 else length / v
@@ -119,6 +123,7 @@ class VirtualLeader:
         s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(t))])
         s *= length / s[-1]  # the trapezoid rule's small deficit, so the path ends where it should
         self._t, self._s, self.duration_s = t, s, float(total)
+        self._speed = np.diff(s) / np.diff(t)
 
     @property
     def length_m(self) -> float:
@@ -147,11 +152,59 @@ class VirtualLeader:
             s -= length
         return self._start.copy(), np.array([1.0, 0.0, 0.0]), 0.0
 
+    def states(self, times: np.ndarray) -> np.ndarray:
+        """``state`` at each time (n, 12), vectorized: the group leader's
+        forecast of its virtual leader over the horizon, every control step."""
+        times = np.asarray(times, dtype=float)
+        out = np.zeros((times.size, NX))
+        if self._length <= 0.0:
+            out[:, 0:3] = self._start
+            if self.spec.yaw_deg is not None:
+                out[:, 8] = math.radians(self.spec.yaw_deg)
+            return out
+        s = np.interp(times, self._t, self._s)
+        speed = np.interp(times, self._t[1:], self._speed)
+        k = np.clip(np.searchsorted(self._ends, s, side="left"), 0, len(self._pieces) - 1)
+        local = np.clip(s - self._begins[k], 0.0, self._lengths[k])
+        pos = np.empty((times.size, 3))
+        tan = np.empty((times.size, 3))
+        curv = np.zeros(times.size)
+        for j, (kind, length, data) in enumerate(self._pieces):
+            m = k == j
+            if not m.any():
+                continue
+            sj = local[m]
+            if kind == "line":
+                p0, d = data
+                pos[m] = p0 + sj[:, None] * d
+                tan[m] = d
+                continue
+            center, radius, a0, turn, z0, z1 = data
+            sign = 1.0 if turn > 0 else -1.0
+            ang = a0 + sign * sj / radius
+            f = sj / length if length > 0 else 0.0
+            pos[m] = np.column_stack(
+                [center[0] + radius * np.cos(ang), center[1] + radius * np.sin(ang), z0 + f * (z1 - z0)]
+            )
+            t3 = np.column_stack(
+                [-sign * np.sin(ang), sign * np.cos(ang), np.full(sj.size, (z1 - z0) / length if length > 0 else 0.0)]
+            )
+            tan[m] = t3 / np.linalg.norm(t3, axis=1)[:, None]
+            curv[m] = sign / radius
+        out[:, 0:3] = pos
+        out[:, 3:6] = tan * speed[:, None]
+        if self.spec.yaw_deg is None:
+            out[:, 8] = np.arctan2(tan[:, 1], tan[:, 0])
+            out[:, 11] = curv * speed * np.hypot(tan[:, 0], tan[:, 1])
+        else:
+            out[:, 8] = math.radians(self.spec.yaw_deg)
+        return out
+
     def state(self, t: float) -> np.ndarray:
         """The 12-state [p, v, 0, 0, yaw, 0, 0, yaw rate] at time t."""
         x = np.zeros(NX)
         s = float(np.interp(t, self._t, self._s))
-        speed = float(np.interp(t, self._t[1:], np.diff(self._s) / np.diff(self._t))) if self._length > 0 else 0.0
+        speed = float(np.interp(t, self._t[1:], self._speed)) if self._length > 0 else 0.0
         pos, tangent, curvature = self._at_distance(s)
         x[0:3] = pos
         x[3:6] = tangent * speed

@@ -26,8 +26,9 @@ SIZES = (1, 6, 24, 48)
 
 def client(base_port: int, n: int, seconds: float) -> None:
     """The scripted side (runs in its own process)."""
+    from companion.actuators import input_to_controls
     from companion.config import load_heli_params
-    from sim_backend.vehicle import OFFBOARD, input_to_controls
+    from sim_backend.vehicle import OFFBOARD
 
     params = load_heli_params()
     controls = input_to_controls(params.hover_input, params)

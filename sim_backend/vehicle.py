@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.actuators import controls_to_input, input_to_controls
 from companion.core.params import HeliParams
 from companion.link import Address, Codec, mav
 from sim_backend.hoverhold import HoverHold
@@ -73,44 +74,6 @@ MSG_IDS = {
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
 EARTH_RADIUS_M = 6_378_137.0
 _REPORTED: set[str] = set()
-
-
-def controls_to_input(controls, params: HeliParams) -> tuple[np.ndarray, bool]:
-    """Normalized actuator controls -> u [M_phi, M_theta, T_M, T_T] and
-    whether anything was saturated (docs/actuators.md).
-
-    controls[0] roll, [1] pitch, [2] yaw (tail), in [-1, 1] over each input's
-    limits (centre + c * half-width); controls[3] throttle in [0, 1] over the
-    main-thrust limits. Plain floats: this runs per vehicle per step.
-    """
-    lim = params.limits
-    saturated = False
-    u = np.empty(4)
-    for j, (c, (lo, hi)) in enumerate(
-        (
-            (controls[0], lim.roll_moment_nm),
-            (controls[1], lim.pitch_moment_nm),
-            (controls[3], lim.main_thrust_n),
-            (controls[2], lim.tail_thrust_n),
-        )
-    ):
-        c = float(c)
-        floor = 0.0 if j == 2 else -1.0
-        if c < floor or c > 1.0:
-            saturated = True
-            c = min(max(c, floor), 1.0)
-        u[j] = lo + c * (hi - lo) if j == 2 else 0.5 * (hi + lo) + c * 0.5 * (hi - lo)
-    return u, saturated
-
-
-def input_to_controls(u: np.ndarray, params: HeliParams) -> np.ndarray:
-    """The inverse of ``controls_to_input`` (8 floats, unused ones 0)."""
-    lo, hi = params.limits.lower, params.limits.upper
-    out = np.zeros(8)
-    n = (np.asarray(u, dtype=float) - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
-    out[0], out[1], out[2] = n[0], n[1], n[3]
-    out[3] = (u[2] - lo[2]) / (hi[2] - lo[2])
-    return out
 
 
 def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:

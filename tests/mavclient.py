@@ -9,8 +9,9 @@ from collections.abc import Callable
 
 import numpy as np
 
+from companion.actuators import input_to_controls
 from companion.link import Codec, mav
-from sim_backend.vehicle import OFFBOARD, input_to_controls
+from sim_backend.vehicle import OFFBOARD
 
 
 class MavClient:

@@ -27,6 +27,19 @@ def _messages(rng):
         mav.MAVLink_heartbeat_message(4, 0, int(rng.integers(0, 256)), int(rng.integers(0, 2**31)), 4, 3),
         mav.MAVLink_command_long_message(1, 1, 400, 0, *rng.normal(size=7)),
         mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # all zeros: a 1-byte payload
+        mav.MAVLink_odometry_message(
+            int(rng.integers(0, 2**62)),
+            1,
+            12,
+            *rng.normal(size=3),
+            list(rng.normal(size=4)),
+            *rng.normal(size=6),
+            [float("nan")] + [0.0] * 20,
+            list(rng.normal(size=21)),
+            3,
+            1,
+            100,
+        ),
     ]
 
 
@@ -57,8 +70,8 @@ def test_decoder_agrees_with_pymavlink_on_valid_and_mutated_frames(rng):
                     assert da.keys() == db.keys()
                     for k in da:
                         va, vb = da[k], db[k]
-                        if isinstance(va, float) and np.isnan(va):
-                            assert np.isnan(vb)
+                        if isinstance(va, float | list):
+                            assert np.array_equal(va, vb, equal_nan=True), k
                         else:
                             assert va == vb, k
                     assert (a.get_srcSystem(), a.get_srcComponent(), a.get_seq()) == (

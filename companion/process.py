@@ -1,0 +1,627 @@
+"""The companion process: one helicopter, its controller, its links.
+
+One thread, one loop (``Companion.run``). Each time the vehicle's state of a
+new step arrives (ATTITUDE + LOCAL_POSITION_NED with the same time stamp):
+
+1. publish it to the formation network (ODOMETRY, the vehicle's time);
+2. in lockstep, wait (bounded) until every leader's state of the same step
+   has arrived, so a whole flight is deterministic;
+3. forecast the leaders over the horizon (constant velocity and yaw rate,
+   shifted by the data's age), or sample the path for the group leader;
+4. one controller update, and SET_ACTUATOR_CONTROL_TARGET stamped with the
+   state's time -- never a command without a fresh state.
+
+Around it: roles from the ground station (``protocol.py``), status at 5 Hz,
+the takeover (stream, arm, OFFBOARD, with retries), and the faults of
+issue 4: a leader's data too old -> the vehicle's own hover-hold until it
+returns; a non-finite or exploding residual -> hover-hold, controller reset,
+rejoin; the vehicle silent -> report and keep trying.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import selectors
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from companion.actuators import input_to_controls
+from companion.core.design import make_controller
+from companion.core.dynamics import rotation
+from companion.core.formation import L_L, TRACK, error_into, formation_output
+from companion.core.prediction import constant_velocity_forecast
+from companion.core.state import NX
+from companion.link import Address, Codec, mav, udp_socket
+from companion.path import VirtualLeader
+from companion.protocol import (
+    COMPANION_COMPID,
+    FLYING,
+    HOLD_LEADER_LOST,
+    HOLD_REINIT,
+    REASONS,
+    ROLE_COMMAND,
+    STATE_NAMES,
+    VEHICLE_LOST,
+    WAITING,
+    Role,
+    RoleError,
+    ack,
+    role_from_command,
+    validate_role,
+)
+from companion.scenario import Scenario
+
+HOVER_HOLD, OFFBOARD = 1, 2  # the vehicle's custom modes (docs/sitl.md)
+
+
+@dataclass
+class CompanionOptions:
+    sysid: int
+    vehicle: Address
+    listen: Address
+    network: tuple[Address, ...]
+    scenario: Scenario
+    lockstep: bool = False
+    leader_timeout_s: float = 0.5  # older leader data: hold
+    lockstep_wait_s: float = 2.0  # wall seconds to wait for a leader's state of this step
+    vehicle_timeout_s: float = 1.0  # no state for this long: report the link lost
+    status_hz: float = 5.0
+    residual_limit: float = 1e5  # |F| beyond this (or non-finite): re-initialize
+    initial_role: Role | None = None
+    known_sysids: tuple[int, ...] = ()
+    collision_radius_m: float | None = None  # None: the controller config's
+
+
+def odometry_to_state(m) -> np.ndarray:
+    """ODOMETRY (NED pose, body twist) -> the 12-state."""
+    x = np.zeros(NX)
+    x[0:3] = (m.x, m.y, m.z)
+    w, a, b, c = m.q
+    x[6] = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
+    x[7] = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
+    x[8] = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+    v_body = np.array([m.vx, m.vy, m.vz])
+    x[3:6] = rotation(x[6], x[7], x[8]) @ v_body if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else v_body
+    x[9:12] = (m.rollspeed, m.pitchspeed, m.yawspeed)
+    return x
+
+
+def state_to_odometry(x: np.ndarray, t_us: int):
+    cr, sr = math.cos(x[6] / 2), math.sin(x[6] / 2)
+    cp, sp = math.cos(x[7] / 2), math.sin(x[7] / 2)
+    cy, sy = math.cos(x[8] / 2), math.sin(x[8] / 2)
+    q = [
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    ]
+    vb = rotation(x[6], x[7], x[8]).T @ x[3:6]
+    nan21 = [math.nan] + [0.0] * 20
+    return mav.MAVLink_odometry_message(
+        t_us,
+        mav.MAV_FRAME_LOCAL_NED,
+        mav.MAV_FRAME_BODY_FRD,
+        x[0],
+        x[1],
+        x[2],
+        q,
+        vb[0],
+        vb[1],
+        vb[2],
+        x[9],
+        x[10],
+        x[11],
+        nan21,
+        nan21,
+        0,
+        mav.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
+
+
+@dataclass
+class LeaderData:
+    t_us: int
+    x: np.ndarray
+    wall: float
+
+
+@dataclass
+class LoopStats:
+    latencies_us: list = field(default_factory=list)
+    solve_us: list = field(default_factory=list)
+    deadline_misses: int = 0
+
+    def summary(self, period_s: float) -> dict:
+        lat = np.array(self.latencies_us) if self.latencies_us else np.array([math.nan])
+        sol = np.array(self.solve_us) if self.solve_us else np.array([math.nan])
+        return {
+            "updates": len(self.latencies_us),
+            "latency_median_us": float(np.median(lat)),
+            "latency_p99_us": float(np.percentile(lat, 99)),
+            "solve_median_us": float(np.median(sol)),
+            "solve_p99_us": float(np.percentile(sol, 99)),
+            "deadline_misses": self.deadline_misses,
+            "period_us": period_s * 1e6,
+        }
+
+
+class Companion:
+    def __init__(self, options: CompanionOptions) -> None:
+        self.o = options
+        sc = options.scenario
+        self.params = sc.params
+        self.config = sc.controller
+        self.period = 1.0 / sc.control_rate_hz
+        self.codec = Codec(options.sysid, COMPANION_COMPID)
+        self.vehicle_sock = udp_socket(None)
+        self.net_sock = udp_socket(options.listen.sockaddr)
+        self.sel = selectors.DefaultSelector()
+        self.sel.register(self.vehicle_sock, selectors.EVENT_READ, "vehicle")
+        self.sel.register(self.net_sock, selectors.EVENT_READ, "net")
+        self.counters: Counter[str] = Counter()
+        self.loop = LoopStats()
+        self.path = VirtualLeader(sc.path) if sc.path is not None else None
+        self.known = set(options.known_sysids or sc.sysids)
+        # Vehicle side.
+        self.pending: dict[int, list] = {}
+        self.last_ms = -1
+        self.x: np.ndarray | None = None
+        self.t = 0.0
+        self.state_wall = -math.inf
+        self.vehicle_mode = -1
+        self.vehicle_armed = False
+        self.vehicle_heard = -math.inf
+        self.want_mode = OFFBOARD
+        self.last_request = -math.inf
+        # Formation side.
+        self.leaders: dict[int, LeaderData] = {}
+        self.role: Role | None = None
+        self.role_t0 = 0.0  # the path's time origin for TRACK
+        self.controller = None
+        self.state = WAITING
+        self.hold_since = -math.inf
+        self.last_stats = None
+        self.last_error = np.full(4, math.nan)
+        self.last_update_t: float | None = None
+        self.gcs_addrs: set[tuple[str, int]] = set()
+        self._stop = False
+        self._next_heartbeat = 0.0
+        self._next_status = 0.0
+        self._u_trim = self.params.hover_input.copy()
+        if options.initial_role is not None:
+            self.set_role(validate_role(options.initial_role, options.sysid, self.known))
+
+    # ------------------------------------------------------------ roles
+
+    def set_role(self, role: Role) -> None:
+        """Fly ``role`` from now; a transition moves the desired values smoothly."""
+        if role.same_as(self.role):
+            return
+        desired = np.array(role.desired, dtype=float)
+        sep = None
+        if role.scheme == L_L:
+            a, b = (self.leaders.get(s) for s in role.leaders)
+            if a is not None and b is not None:
+                sep = float(np.linalg.norm(a.x[:3] - b.x[:3]))
+        if (
+            self.controller is not None
+            and self.role is not None
+            and role.scheme == self.role.scheme
+            and role.leaders == self.role.leaders
+        ):
+            target = self.controller.target.transition_to(desired, self.t, role.transition_s)
+            problem = make_controller(self.params, self.config, role.scheme, desired, sep).ocp
+            self.controller.set_problem(problem, target)
+        else:
+            self.controller = make_controller(self.params, self.config, role.scheme, desired, sep)
+            if role.scheme == TRACK:
+                self.role_t0 = self.t if self.x is not None else 0.0
+        self.role = role
+        self.counters["roles_taken"] += 1
+        self.want_mode = OFFBOARD
+
+    def _handle_role(self, msg, addr) -> None:
+        if msg.target_system != self.o.sysid or msg.target_component not in (0, COMPANION_COMPID):
+            self.counters["wrong_target"] += 1
+            return
+        try:
+            role = validate_role(role_from_command(msg), self.o.sysid, self.known)
+            if role.scheme == TRACK and self.path is None:
+                raise RoleError("no path in the configuration")
+            self.set_role(role)
+            result, code = mav.MAV_RESULT_ACCEPTED, 0
+        except RoleError as exc:
+            result, code = mav.MAV_RESULT_DENIED, exc.code
+            self.counters["roles_refused"] += 1
+            self._text(mav.MAV_SEVERITY_WARNING, f"role refused: {exc}", addr)
+        self._send(ack(ROLE_COMMAND, result, code, msg.get_srcSystem(), msg.get_srcComponent()), addr)
+
+    # ------------------------------------------------------------ io
+
+    def _send(self, msg, addr: tuple[str, int], sock=None) -> None:
+        try:
+            (sock or self.net_sock).sendto(self.codec.encode(msg), addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def _to_vehicle(self, msg) -> None:
+        try:
+            self.vehicle_sock.sendto(self.codec.encode(msg), self.o.vehicle.sockaddr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def _broadcast(self, data: bytes) -> None:
+        for a in self.o.network:
+            try:
+                self.net_sock.sendto(data, a.sockaddr)
+            except OSError:
+                self.counters["tx_errors"] += 1
+        for a in self.gcs_addrs:
+            if a not in {n.sockaddr for n in self.o.network}:
+                try:
+                    self.net_sock.sendto(data, a)
+                except OSError:
+                    self.counters["tx_errors"] += 1
+
+    def _text(self, severity: int, text: str, addr=None) -> None:
+        msg = mav.MAVLink_statustext_message(severity, text[:50].encode())
+        if addr is not None:
+            self._send(msg, addr)
+        self._broadcast(self.codec.encode(msg))
+
+    def _pump(self, timeout: float) -> bool:
+        """Handle what arrives within ``timeout``; True if a new own state came."""
+        new_state = False
+        for key, _ in self.sel.select(timeout=max(timeout, 0.0)):
+            sock = key.fileobj
+            for _ in range(256):
+                try:
+                    data, addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    self.counters["rx_errors"] += 1
+                    break
+                if key.data == "vehicle":
+                    new_state |= self._from_vehicle(data)
+                else:
+                    self._from_network(data, addr)
+        return new_state
+
+    def _from_vehicle(self, data: bytes) -> bool:
+        new = False
+        for m in self.codec.decode(data):
+            if m.get_srcSystem() != self.o.sysid:
+                continue
+            kind = m.get_type()
+            if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
+                ms = m.time_boot_ms
+                if ms <= self.last_ms:
+                    continue
+                slot = self.pending.setdefault(ms, [None, None])
+                slot[0 if kind == "LOCAL_POSITION_NED" else 1] = m
+                if slot[0] is not None and slot[1] is not None:
+                    lpn, att = slot
+                    self.x = np.array(
+                        [
+                            lpn.x,
+                            lpn.y,
+                            lpn.z,
+                            lpn.vx,
+                            lpn.vy,
+                            lpn.vz,
+                            att.roll,
+                            att.pitch,
+                            att.yaw,
+                            att.rollspeed,
+                            att.pitchspeed,
+                            att.yawspeed,
+                        ],
+                        dtype=float,
+                    )
+                    self.t = ms / 1000.0
+                    self.last_ms = ms
+                    self.state_wall = time.monotonic()
+                    self.pending = {k: v for k, v in self.pending.items() if k > ms}
+                    new = True
+            elif kind == "HEARTBEAT":
+                self.vehicle_mode = m.custom_mode
+                self.vehicle_armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.vehicle_heard = time.monotonic()
+            elif kind == "STATUSTEXT":
+                self.counters["vehicle_texts"] += 1
+        return new
+
+    def _from_network(self, data: bytes, addr: tuple[str, int]) -> None:
+        for m in self.codec.decode(data):
+            src = m.get_srcSystem()
+            kind = m.get_type()
+            if kind == "ODOMETRY":
+                if src == self.o.sysid:
+                    continue
+                prev = self.leaders.get(src)
+                if prev is None or m.time_usec > prev.t_us:
+                    self.leaders[src] = LeaderData(int(m.time_usec), odometry_to_state(m), time.monotonic())
+                self.known.add(src)
+            elif kind == "COMMAND_LONG":
+                if m.command == ROLE_COMMAND:
+                    self.gcs_addrs.add(addr)
+                    self._handle_role(m, addr)
+                elif m.target_system == self.o.sysid and m.target_component == COMPANION_COMPID:
+                    self._send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, m.get_srcComponent()), addr)
+            elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
+                self.gcs_addrs.add(addr)
+
+    # ------------------------------------------------------------ control
+
+    def _leader_inputs(self, n_steps: int, dtau: float):
+        """(nodes, rates, ages_s) of the role's leaders, or None if any is stale."""
+        if self.role.scheme == TRACK:
+            tp = self.t - self.role_t0
+            nodes = self.path.states(tp + dtau * np.arange(n_steps + 1))[None]
+            rates = np.zeros_like(nodes)
+            rates[0, :, 0:3] = nodes[0, :, 3:6]
+            rates[0, :, 8] = nodes[0, :, 11]
+            return nodes, rates, [0.0]
+        states, ages = [], []
+        for s in self.role.leaders:
+            d = self.leaders.get(s)
+            if d is None:
+                return None
+            age = self.t - d.t_us * 1e-6
+            if age > self.o.leader_timeout_s:
+                return None
+            states.append(d.x)
+            ages.append(max(age, 0.0))
+        nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
+        return nodes, rates, ages
+
+    def _wait_for_leaders(self) -> None:
+        """Lockstep: each leader's state of this step, or give up after a bound."""
+        if self.role is None or self.role.scheme == TRACK:
+            return
+        t_us = round(self.t * 1e6)
+        end = time.monotonic() + self.o.lockstep_wait_s
+        while True:
+            missing = [s for s in self.role.leaders if self.leaders.get(s) is None or self.leaders[s].t_us < t_us]
+            if not missing:
+                return
+            remaining = end - time.monotonic()
+            if remaining <= 0:
+                self.counters["lockstep_leader_misses"] += 1
+                return
+            self._pump(min(remaining, 0.05))
+
+    def _obstacles(self, n_steps: int, dtau: float) -> np.ndarray | None:
+        if self.config.collision_weight <= 0:
+            return None
+        others = [d for s, d in self.leaders.items() if s != self.o.sysid and self.t - d.t_us * 1e-6 <= 1.0]
+        if not others:
+            return None
+        ages = np.array([max(self.t - d.t_us * 1e-6, 0.0) for d in others])
+        nodes, _ = constant_velocity_forecast(np.array([d.x for d in others]), n_steps, dtau, ages)
+        return np.ascontiguousarray(nodes[:, :, :3])
+
+    def _control(self, received: float) -> None:
+        """One step from a fresh state: publish, wait, solve, command."""
+        self._broadcast(self.codec.encode(state_to_odometry(self.x, round(self.t * 1e6))))
+        if self.role is None:
+            return
+        if self.o.lockstep:
+            self._wait_for_leaders()
+        ocp = self.controller.ocp
+        inputs = self._leader_inputs(ocp.n_steps, ocp.dtau)
+        stamp_ms = round(self.t * 1000)
+        if inputs is None:
+            self._hold(HOLD_LEADER_LOST)
+            self._command(self._u_trim, stamp_ms)
+            return
+        nodes, rates, ages = inputs
+        if self.state in (HOLD_LEADER_LOST, HOLD_REINIT):
+            if self.state == HOLD_LEADER_LOST or time.monotonic() - self.hold_since > 0.5:
+                self._rejoin()
+            else:
+                self._command(self._u_trim, stamp_ms)
+                return
+        dt = self.period if self.last_update_t is None else max(self.t - self.last_update_t, 1e-4)
+        obstacles = self._obstacles(ocp.n_steps, ocp.dtau)
+        u, stats = self.controller.update(self.t, self.x, nodes, dt, leader_rates=rates, obstacles=obstacles)
+        self.last_update_t = self.t
+        self.last_stats = stats
+        self.ages = ages
+        if not stats.ok or stats.f_norm > self.o.residual_limit:
+            self.counters["reinits"] += 1
+            self.controller.reset()
+            self._hold(HOLD_REINIT)
+            self._text(mav.MAV_SEVERITY_WARNING, f"residual {stats.f_norm:.3g}: re-init, hold")
+            self._command(self._u_trim, stamp_ms)
+            return
+        if self.state == WAITING:
+            self.state = FLYING
+        self._command(u, stamp_ms)
+        self._error(nodes)
+        lat = (time.monotonic() - received) * 1e6
+        self.loop.latencies_us.append(lat)
+        self.loop.solve_us.append(stats.solve_time_s * 1e6)
+        if lat > self.period * 1e6:
+            self.loop.deadline_misses += 1
+
+    def _error(self, nodes: np.ndarray) -> None:
+        y, _ = formation_output(self.role.scheme, self.x, nodes[:, 0], self.params, self.config.yaw_relative)
+        e = np.empty(4)
+        error_into(self.role.scheme, y, self.controller.target.at(self.t), e)
+        self.last_error = e
+
+    def _command(self, u: np.ndarray, stamp_ms: int) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET for step ``stamp_ms`` (docs/actuators.md)."""
+        controls = input_to_controls(u, self.params)
+        self._to_vehicle(
+            mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, self.o.sysid, 1, controls.tolist())
+        )
+        self.counters["commands"] += 1
+
+    def _hold(self, why: int) -> None:
+        if self.state != why:
+            self.state = why
+            self.hold_since = time.monotonic()
+            self.want_mode = HOVER_HOLD
+            self.last_request = -math.inf
+            self.counters["holds"] += 1
+            self._text(mav.MAV_SEVERITY_WARNING, f"hold: {STATE_NAMES[why]}")
+
+    def _rejoin(self) -> None:
+        self.controller.reset()
+        self.last_update_t = None
+        self.state = FLYING
+        self.want_mode = OFFBOARD
+        self.last_request = -math.inf
+        self._text(mav.MAV_SEVERITY_INFO, "rejoining the formation")
+
+    # ------------------------------------------------------------ housekeeping
+
+    def _housekeeping(self, now: float) -> None:
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + 1.0
+            hb = mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, self.state, mav.MAV_STATE_ACTIVE, 3
+            )
+            self._to_vehicle(hb)
+            self._broadcast(self.codec.encode(hb))
+        if self.x is not None and now - self.state_wall > self.o.vehicle_timeout_s:
+            if self.state != VEHICLE_LOST:
+                self.state = VEHICLE_LOST
+                self.counters["vehicle_lost"] += 1
+                self._text(mav.MAV_SEVERITY_ERROR, "vehicle link lost: no state")
+        elif self.state == VEHICLE_LOST:
+            self.state = FLYING if self.role is not None else WAITING
+            self._text(mav.MAV_SEVERITY_INFO, "vehicle link back")
+        # Takeover and mode changes, retried until the vehicle confirms.
+        if self.role is not None and self.x is not None and now - self.state_wall < self.o.vehicle_timeout_s:
+            ok = self.vehicle_mode == self.want_mode and (self.vehicle_armed or self.want_mode != OFFBOARD)
+            if not ok and now - self.last_request > 0.5:
+                self.last_request = now
+                if not self.vehicle_armed:
+                    self._to_vehicle(
+                        mav.MAVLink_command_long_message(
+                            self.o.sysid, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                        )
+                    )
+                self._to_vehicle(
+                    mav.MAVLink_command_long_message(
+                        self.o.sysid,
+                        1,
+                        mav.MAV_CMD_DO_SET_MODE,
+                        0,
+                        mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                        self.want_mode,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    )
+                )
+        if now >= self._next_status:
+            self._next_status = now + 1.0 / self.o.status_hz
+            self._status()
+
+    def _status(self) -> None:
+        st = self.last_stats
+        e = self.last_error
+        ms = round(self.t * 1000) & 0xFFFFFFFF
+        lever = 1.0
+        if self.role is not None and self.role.scheme != TRACK:
+            lever = float(self.role.desired[0])
+        ferr = math.nan
+        if np.all(np.isfinite(e)) and self.role is not None:
+            if self.role.scheme == TRACK:
+                ferr = float(np.linalg.norm(e[:3]))
+            elif self.role.scheme == L_L:
+                ferr = float(math.sqrt(e[0] ** 2 + e[1] ** 2 + (lever * e[2]) ** 2))
+            else:
+                ferr = float(math.sqrt(e[0] ** 2 + (lever * e[1]) ** 2 + e[2] ** 2))
+        ages = getattr(self, "ages", [])
+        lat = self.loop.latencies_us[-1] if self.loop.latencies_us else math.nan
+        floats = {
+            "ferr_m": ferr,
+            "e1": e[0],
+            "e2": e[1],
+            "e3": e[2],
+            "e4": e[3],
+            "fnorm": st.f_norm if st else math.nan,
+            "solve_us": st.solve_time_s * 1e6 if st else math.nan,
+            "lat_us": lat,
+            "age1_ms": ages[0] * 1e3 if len(ages) > 0 else math.nan,
+            "age2_ms": ages[1] * 1e3 if len(ages) > 1 else math.nan,
+        }
+        lead = ((*self.role.leaders, 0, 0))[:2] if self.role else (0, 0)
+        ints = {
+            "cstate": self.state,
+            "gm_iter": st.gmres_iterations if st else 0,
+            "role": self.role.scheme if self.role else -1,
+            "lead1": lead[0],
+            "lead2": lead[1],
+            "misses": self.loop.deadline_misses,
+        }
+        frames = [
+            self.codec.encode(mav.MAVLink_named_value_float_message(ms, k.encode(), float(v)))
+            for k, v in floats.items()
+        ]
+        frames += [
+            self.codec.encode(mav.MAVLink_named_value_int_message(ms, k.encode(), int(v))) for k, v in ints.items()
+        ]
+        self._broadcast(b"".join(frames))
+
+    # ------------------------------------------------------------ loop
+
+    def run(self, duration_s: float | None = None, wall_limit_s: float | None = None) -> dict:
+        start = time.monotonic()
+        self._to_vehicle(
+            mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
+            )
+        )
+        while not self._stop:
+            now = time.monotonic()
+            if wall_limit_s is not None and now - start > wall_limit_s:
+                break
+            if duration_s is not None and self.t >= duration_s - 0.5 * self.period:
+                break
+            if self._pump(min(self._next_heartbeat, self._next_status) - now if self.x is not None else 0.1):
+                self._control(self.state_wall)
+            self._housekeeping(time.monotonic())
+        return self.summary()
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def summary(self) -> dict:
+        return {
+            "sysid": self.o.sysid,
+            "t": self.t,
+            "state": STATE_NAMES[self.state],
+            "role": None
+            if self.role is None
+            else {"scheme": self.role.scheme, "leaders": self.role.leaders, "desired": list(self.role.desired)},
+            "loop": self.loop.summary(self.period),
+            "counters": dict(self.counters),
+            "codec": dict(self.codec.counters),
+        }
+
+    def write_summary(self, path: str) -> None:
+        with open(path, "w") as f:
+            json.dump(self.summary(), f, indent=1)
+
+    def close(self) -> None:
+        self.sel.close()
+        self.vehicle_sock.close()
+        self.net_sock.close()
+
+
+__all__ = ["REASONS", "Companion", "CompanionOptions"]

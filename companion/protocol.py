@@ -1,0 +1,155 @@
+"""The formation protocol on top of MAVLink (docs/protocol.md).
+
+Everything here is standard MAVLink 2 (common.xml); heliform only gives two
+user command ids a meaning and names its status values:
+
+* **Role** -- ``COMMAND_LONG`` with ``command = MAV_CMD_USER_1`` (31010) to
+  the companion (its helicopter's system id, component 191):
+
+  ====== ===================================================================
+  param1 scheme: 0 track (the scenario's path), 1 l-alpha, 2 l-l
+  param2 leaders: leader1 + 256 * leader2 (system ids; 0: none / the path)
+  param3 transition time [s] from the current desired values (0: a step)
+  param4 desired y1 [m]: l12 / l13 / x_f
+  param5 desired y2: alpha12 [rad] / l23 [m] / y_f [m]
+  param6 desired y3: z12 [m] / beta123 [rad] / z_f [m]
+  param7 desired y4: yaw relative to the (first) leader's [rad]
+  ====== ===================================================================
+
+  Answered by ``COMMAND_ACK``: ACCEPTED, or DENIED with ``result_param2`` a
+  reason code (``REASONS``) and a STATUSTEXT with the reason in words. A
+  repeat of the role being flown is accepted and changes nothing
+  (idempotent: the ground station retries until it has an ACK).
+* **Status** -- about 5 Hz from every companion: ``NAMED_VALUE_FLOAT`` and
+  ``NAMED_VALUE_INT`` (``STATUS_FLOATS``, ``STATUS_INTS``), which MAVProxy
+  and QGroundControl list and plot as they are.
+* **State sharing** -- each companion publishes its helicopter's state as
+  ``ODOMETRY`` (NED position, attitude quaternion, body-frame velocity and
+  rates, ``time_usec`` = the vehicle's clock) at the control rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.formation import L_ALPHA, L_L, N_LEADERS, TRACK
+from companion.link import mav
+
+ROLE_COMMAND = mav.MAV_CMD_USER_1  # 31010
+COMPANION_COMPID = mav.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+GCS_SYSID = 255
+
+# Reason codes in COMMAND_ACK.result_param2 when a role is refused.
+REASONS = {
+    1: "unknown scheme",
+    2: "non-finite value",
+    3: "a helicopter cannot lead itself",
+    4: "l-l needs two distinct leaders",
+    5: "unknown leader",
+    6: "the scheme takes one leader",
+    7: "geometry no triangle can have",
+    8: "transition time must be >= 0",
+    9: "track follows the path: leader must be 0",
+    10: "no path in the configuration",
+}
+REASON_CODES = {v: k for k, v in REASONS.items()}
+
+# Companion states (NAMED_VALUE_INT "cstate").
+WAITING, FLYING, HOLD_LEADER_LOST, HOLD_REINIT, VEHICLE_LOST = range(5)
+STATE_NAMES = {
+    WAITING: "waiting",
+    FLYING: "flying",
+    HOLD_LEADER_LOST: "hold: leader lost",
+    HOLD_REINIT: "hold: re-init",
+    VEHICLE_LOST: "vehicle link lost",
+}
+
+STATUS_FLOATS = ("ferr_m", "e1", "e2", "e3", "e4", "fnorm", "solve_us", "lat_us", "age1_ms", "age2_ms")
+STATUS_INTS = ("cstate", "gm_iter", "role", "lead1", "lead2", "misses")
+
+
+class RoleError(ValueError):
+    """A role that cannot be flown; ``code`` is its ``REASONS`` key."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.code = REASON_CODES.get(reason, 0)
+
+
+@dataclass(frozen=True)
+class Role:
+    """A follower's role in SI units and radians (degrees only at the CLI/files)."""
+
+    scheme: int
+    leaders: tuple[int, ...]  # () for track
+    desired: tuple[float, float, float, float]
+    transition_s: float = 0.0
+
+    def same_as(self, other: Role | None) -> bool:
+        """Equal up to float32 rounding of the wire (what makes a repeat idempotent)."""
+        if other is None or self.scheme != other.scheme or self.leaders != other.leaders:
+            return False
+        return bool(np.allclose(self.desired, other.desired, rtol=1e-6, atol=1e-6))
+
+
+def validate_role(role: Role, own_sysid: int, known: set[int] | None = None) -> Role:
+    """The role if it can be flown, else RoleError with the reason."""
+    if role.scheme not in N_LEADERS:
+        raise RoleError("unknown scheme")
+    if not all(math.isfinite(v) for v in (*role.desired, role.transition_s)):
+        raise RoleError("non-finite value")
+    if role.transition_s < 0:
+        raise RoleError("transition time must be >= 0")
+    if role.scheme == TRACK:
+        if role.leaders:
+            raise RoleError("track follows the path: leader must be 0")
+        return role
+    if own_sysid in role.leaders:
+        raise RoleError("a helicopter cannot lead itself")
+    if role.scheme == L_L and (len(role.leaders) != 2 or role.leaders[0] == role.leaders[1]):
+        raise RoleError("l-l needs two distinct leaders")
+    if role.scheme == L_ALPHA and len(role.leaders) != 1:
+        raise RoleError("the scheme takes one leader")
+    if known is not None and any(s not in known for s in role.leaders):
+        raise RoleError("unknown leader")
+    if role.scheme == L_ALPHA and role.desired[0] <= 0:
+        raise RoleError("geometry no triangle can have")
+    if role.scheme == L_L and (role.desired[0] <= 0 or role.desired[1] <= 0):
+        raise RoleError("geometry no triangle can have")
+    return role
+
+
+def role_to_command(role: Role, target_sysid: int) -> object:
+    """The COMMAND_LONG that asks ``target_sysid``'s companion to fly ``role``."""
+    lead = ((*role.leaders, 0, 0))[:2]
+    return mav.MAVLink_command_long_message(
+        target_sysid,
+        COMPANION_COMPID,
+        ROLE_COMMAND,
+        0,
+        float(role.scheme),
+        float(lead[0] + 256 * lead[1]),
+        float(role.transition_s),
+        *(float(v) for v in role.desired),
+    )
+
+
+def role_from_command(msg) -> Role:
+    """Decode a role COMMAND_LONG (RoleError if it cannot even be read)."""
+    params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    if not all(math.isfinite(p) for p in params):
+        raise RoleError("non-finite value")
+    scheme = round(msg.param1)
+    packed = round(msg.param2)
+    if scheme != msg.param1 or packed != msg.param2 or packed < 0:
+        raise RoleError("unknown scheme" if scheme != msg.param1 else "unknown leader")
+    l1, l2 = packed % 256, packed // 256
+    leaders = tuple(s for s in (l1, l2) if s != 0)
+    return Role(scheme, leaders, (msg.param4, msg.param5, msg.param6, msg.param7), msg.param3)
+
+
+def ack(command: int, result: int, reason_code: int, target_system: int, target_component: int) -> object:
+    return mav.MAVLink_command_ack_message(command, result, 0, reason_code, target_system, target_component)
