@@ -35,6 +35,7 @@ from companion.core.dynamics import rotation
 from companion.core.formation import L_L, TRACK, error_into, formation_output
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
+from companion.core.target import FormationTarget
 from companion.link import Address, Codec, mav, udp_socket
 from companion.path import VirtualLeader
 from companion.protocol import (
@@ -182,6 +183,7 @@ class Companion:
         # Formation side.
         self.leaders: dict[int, LeaderData] = {}
         self.role: Role | None = None
+        self.pending_role: Role | None = None
         self.role_t0 = 0.0  # the path's time origin for TRACK
         self.controller = None
         self.state = WAITING
@@ -190,6 +192,11 @@ class Companion:
         self.last_error = np.full(4, math.nan)
         self.last_update_t: float | None = None
         self.gcs_addrs: set[tuple[str, int]] = set()
+        self._gcs_network: set[tuple[str, int]] = set()  # --network entries that turned out to be ground stations
+        self.peer_addr: dict[int, tuple[str, int]] = {}  # companions heard on the network, by system id
+        self.subscribers: dict[tuple[str, int], float] = {}  # who asked for our state stream, until when
+        self._last_state_frame: bytes | None = None
+        self._next_subscribe = 0.0
         self._stop = False
         self._next_heartbeat = 0.0
         self._next_status = 0.0
@@ -200,9 +207,25 @@ class Companion:
     # ------------------------------------------------------------ roles
 
     def set_role(self, role: Role) -> None:
-        """Fly ``role`` from now; a transition moves the desired values smoothly."""
+        """Fly ``role`` from now; a transition moves the desired values smoothly.
+
+        A role with new leaders waits (``pending_role``) until their states
+        have come in, so that its transition can start from the geometry
+        flown now; the old role flies meanwhile."""
         if role.same_as(self.role):
+            self.pending_role = None
             return
+        new_leaders = self.role is None or role.leaders != self.role.leaders
+        if (
+            self.role is not None
+            and new_leaders
+            and role.transition_s > 0
+            and not all(s in self.leaders for s in role.leaders)
+        ):
+            self.pending_role = role
+            self._next_subscribe = 0.0
+            return
+        self.pending_role = None
         desired = np.array(role.desired, dtype=float)
         sep = None
         if role.scheme == L_L:
@@ -222,9 +245,27 @@ class Companion:
             self.controller = make_controller(self.params, self.config, role.scheme, desired, sep)
             if role.scheme == TRACK:
                 self.role_t0 = self.t if self.x is not None else 0.0
+            start = self._measure(role) if role.transition_s > 0 else None
+            if start is not None:
+                # A new scheme or new leaders: move from the geometry flown now,
+                # measured in the new scheme, to the new desired values.
+                target = FormationTarget(role.scheme, desired, start=start, t_start=self.t, duration=role.transition_s)
+                self.controller.set_target(target)
         self.role = role
         self.counters["roles_taken"] += 1
         self.want_mode = OFFBOARD
+
+    def _measure(self, role: Role) -> np.ndarray | None:
+        """The role's outputs at the current state and leader data, if known."""
+        if self.x is None or role.scheme == TRACK:
+            return None
+        leaders = [self.leaders.get(s) for s in role.leaders]
+        if any(d is None for d in leaders):
+            return None
+        y, _ = formation_output(
+            role.scheme, self.x, np.array([d.x for d in leaders]), self.params, self.config.yaw_relative
+        )
+        return y
 
     def _handle_role(self, msg, addr) -> None:
         if msg.target_system != self.o.sysid or msg.target_component not in (0, COMPANION_COMPID):
@@ -234,7 +275,8 @@ class Companion:
             role = validate_role(role_from_command(msg), self.o.sysid, self.known)
             if role.scheme == TRACK and self.path is None:
                 raise RoleError("no path in the configuration")
-            self.set_role(role)
+            if self.pending_role is None or not role.same_as(self.pending_role):
+                self.set_role(role)
             result, code = mav.MAV_RESULT_ACCEPTED, 0
         except RoleError as exc:
             result, code = mav.MAV_RESULT_DENIED, exc.code
@@ -268,6 +310,69 @@ class Companion:
                     self.net_sock.sendto(data, a)
                 except OSError:
                     self.counters["tx_errors"] += 1
+
+    def _publish_state(self, data: bytes) -> None:
+        """The state at the control rate, to whoever subscribed to it (its
+        followers, neighbours for collision avoidance, a curious ground
+        station) with SET_MESSAGE_INTERVAL for ODOMETRY."""
+        self._last_state_frame = data
+        now = time.monotonic()
+        for addr, until in list(self.subscribers.items()):
+            if now > until:
+                del self.subscribers[addr]
+                continue
+            try:
+                self.net_sock.sendto(data, addr)
+            except OSError:
+                self.counters["tx_errors"] += 1
+
+    def _subscribe(self, now: float) -> None:
+        """Ask each leader (and neighbour, for collision avoidance) for its
+        state stream; renewed every second, it lapses 5 s after the last ask."""
+        if self.role is None or now < self._next_subscribe:
+            return
+        self._next_subscribe = now + 1.0
+        wanted = set(self.role.leaders)
+        if self.pending_role is not None:
+            wanted |= set(self.pending_role.leaders)
+        if self.config.collision_weight > 0:
+            wanted |= set(self.peer_addr)
+        for sysid in wanted:
+            addr = self.peer_addr.get(sysid)
+            if addr is not None:
+                self._send(
+                    mav.MAVLink_command_long_message(
+                        sysid,
+                        COMPANION_COMPID,
+                        mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        0,
+                        mav.MAVLINK_MSG_ID_ODOMETRY,
+                        self.period * 1e6,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    ),
+                    addr,
+                )
+
+    def _handle_interval(self, m, addr) -> None:
+        if int(m.param1) != mav.MAVLINK_MSG_ID_ODOMETRY:
+            self._send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, m.get_srcSystem(), m.get_srcComponent()), addr)
+            return
+        if m.param2 < 0:
+            self.subscribers.pop(addr, None)
+        else:
+            fresh = addr not in self.subscribers
+            self.subscribers[addr] = time.monotonic() + 5.0
+            if fresh and self._last_state_frame is not None:
+                # A new follower gets the current state at once (lockstep: it may be waiting for it).
+                try:
+                    self.net_sock.sendto(self._last_state_frame, addr)
+                except OSError:
+                    self.counters["tx_errors"] += 1
+        self._send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, m.get_srcSystem(), m.get_srcComponent()), addr)
 
     def _text(self, severity: int, text: str, addr=None) -> None:
         msg = mav.MAVLink_statustext_message(severity, text[:50].encode())
@@ -342,6 +447,9 @@ class Companion:
         for m in self.codec.decode(data):
             src = m.get_srcSystem()
             kind = m.get_type()
+            if m.get_srcComponent() == COMPANION_COMPID and src != self.o.sysid and src not in self.peer_addr:
+                self.peer_addr[src] = addr
+                self._next_subscribe = 0.0
             if kind == "ODOMETRY":
                 if src == self.o.sysid:
                     continue
@@ -352,11 +460,16 @@ class Companion:
             elif kind == "COMMAND_LONG":
                 if m.command == ROLE_COMMAND:
                     self.gcs_addrs.add(addr)
+                    self._gcs_network.add(addr)
                     self._handle_role(m, addr)
                 elif m.target_system == self.o.sysid and m.target_component == COMPANION_COMPID:
-                    self._send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, m.get_srcComponent()), addr)
+                    if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+                        self._handle_interval(m, addr)
+                    else:
+                        self._send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, m.get_srcComponent()), addr)
             elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
                 self.gcs_addrs.add(addr)
+                self._gcs_network.add(addr)
 
     # ------------------------------------------------------------ control
 
@@ -410,7 +523,7 @@ class Companion:
 
     def _control(self, received: float) -> None:
         """One step from a fresh state: publish, wait, solve, command."""
-        self._broadcast(self.codec.encode(state_to_odometry(self.x, round(self.t * 1e6))))
+        self._publish_state(self.codec.encode(state_to_odometry(self.x, round(self.t * 1e6))))
         if self.role is None:
             return
         if self.o.lockstep:
@@ -501,8 +614,18 @@ class Companion:
         elif self.state == VEHICLE_LOST:
             self.state = FLYING if self.role is not None else WAITING
             self._text(mav.MAV_SEVERITY_INFO, "vehicle link back")
-        # Takeover and mode changes, retried until the vehicle confirms.
-        if self.role is not None and self.x is not None and now - self.state_wall < self.o.vehicle_timeout_s:
+        self._subscribe(now)
+        if self.pending_role is not None and all(s in self.leaders for s in self.pending_role.leaders):
+            self.set_role(self.pending_role)
+        # Takeover and mode changes, retried until the vehicle confirms; not
+        # before every leader's state has come in at least once.
+        have_leaders = self.role is not None and all(s in self.leaders for s in self.role.leaders)
+        if (
+            self.role is not None
+            and self.x is not None
+            and now - self.state_wall < self.o.vehicle_timeout_s
+            and (have_leaders or self.want_mode != OFFBOARD)
+        ):
             ok = self.vehicle_mode == self.want_mode and (self.vehicle_armed or self.want_mode != OFFBOARD)
             if not ok and now - self.last_request > 0.5:
                 self.last_request = now
@@ -527,8 +650,9 @@ class Companion:
                         0,
                     )
                 )
-        if now >= self._next_status:
-            self._next_status = now + 1.0 / self.o.status_hz
+        # Status on the vehicle's clock: 5 Hz of simulated time in lockstep too.
+        if self.x is not None and self.t >= self._next_status - 1e-9:
+            self._next_status = self.t + 1.0 / self.o.status_hz
             self._status()
 
     def _status(self) -> None:
@@ -548,12 +672,17 @@ class Companion:
                 ferr = float(math.sqrt(e[0] ** 2 + (lever * e[1]) ** 2 + e[2] ** 2))
         ages = getattr(self, "ages", [])
         lat = self.loop.latencies_us[-1] if self.loop.latencies_us else math.nan
+        d = self.controller.target.at(self.t) if self.controller is not None else np.full(4, math.nan)
         floats = {
             "ferr_m": ferr,
             "e1": e[0],
             "e2": e[1],
             "e3": e[2],
             "e4": e[3],
+            "d1": d[0],
+            "d2": d[1],
+            "d3": d[2],
+            "d4": d[3],
             "fnorm": st.f_norm if st else math.nan,
             "solve_us": st.solve_time_s * 1e6 if st else math.nan,
             "lat_us": lat,
@@ -591,9 +720,11 @@ class Companion:
             now = time.monotonic()
             if wall_limit_s is not None and now - start > wall_limit_s:
                 break
-            if duration_s is not None and self.t >= duration_s - 0.5 * self.period:
+            # The simulator stops at t = duration without sending that state: the
+            # last one a companion sees is one period earlier.
+            if duration_s is not None and self.t >= duration_s - 1.5 * self.period:
                 break
-            if self._pump(min(self._next_heartbeat, self._next_status) - now if self.x is not None else 0.1):
+            if self._pump(min(self._next_heartbeat - now, 0.05) if self.x is not None else 0.1):
                 self._control(self.state_wall)
             self._housekeeping(time.monotonic())
         return self.summary()

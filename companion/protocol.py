@@ -67,7 +67,22 @@ STATE_NAMES = {
     VEHICLE_LOST: "vehicle link lost",
 }
 
-STATUS_FLOATS = ("ferr_m", "e1", "e2", "e3", "e4", "fnorm", "solve_us", "lat_us", "age1_ms", "age2_ms")
+STATUS_FLOATS = (
+    "ferr_m",
+    "e1",
+    "e2",
+    "e3",
+    "e4",
+    "d1",
+    "d2",
+    "d3",
+    "d4",
+    "fnorm",
+    "solve_us",
+    "lat_us",
+    "age1_ms",
+    "age2_ms",
+)
 STATUS_INTS = ("cstate", "gm_iter", "role", "lead1", "lead2", "misses")
 
 

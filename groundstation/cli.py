@@ -1,13 +1,248 @@
-"""``heliform-gcs``: the ground station's command line."""
+"""``heliform-gcs``: the ground station's command line.
+
+    heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N]
+    heliform-gcs status [--json] [--watch]
+    heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
+    heliform-gcs reconfigure FORMATION.yaml [--transition S]
+    heliform-gcs plot flight.tlog [--out DIR]
+
+With no arguments ``fly`` flies configs/paper_triangle6.yaml, the paper's
+Section V, in lockstep, and leaves its logs in a new folder under runs/.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import math
+import os
 import sys
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="heliform-gcs", description="heliform ground station")
+    sub = ap.add_subparsers(dest="command", metavar="COMMAND")
+
+    fly = sub.add_parser("fly", help="fly a SITL formation flight end to end")
+    fly.add_argument("scenario", nargs="?", help="scenario YAML (default: configs/paper_triangle6.yaml)")
+    fly.add_argument("--out", metavar="DIR", help="run folder (default: a new folder under runs/)")
+    fly.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
+    fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
+    fly.add_argument("--seed", type=int, help="override the scenario's seed")
+    fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+    def flight_args(p):
+        p.add_argument("--flight", metavar="DIR", help="the run folder of the flight (default: runs/latest)")
+        p.add_argument(
+            "--companion",
+            action="append",
+            default=[],
+            metavar="N=HOST:PORT",
+            help="a companion's address instead of a run folder (repeatable)",
+        )
+        p.add_argument(
+            "--vehicle",
+            action="append",
+            default=[],
+            metavar="N=HOST:PORT",
+            help="a vehicle's address (status only; repeatable)",
+        )
+
+    st = sub.add_parser("status", help="a table of every helicopter of a running flight")
+    flight_args(st)
+    st.add_argument("--json", action="store_true", help="print JSON for scripts")
+    st.add_argument("--watch", action="store_true", help="refresh every second until Ctrl-C")
+
+    asg = sub.add_parser("assign", help="give one helicopter a role")
+    flight_args(asg)
+    asg.add_argument("sysid", type=int)
+    asg.add_argument("--scheme", required=True, choices=("l-alpha", "l-l", "leader"))
+    asg.add_argument("--leader", type=int, action="append", default=[], metavar="SYSID")
+    asg.add_argument(
+        "--params",
+        metavar="A,B,C,D",
+        help="l-alpha: l_m,alpha_deg,z_m,yaw_deg; l-l: "
+        "l1_m,l2_m,beta_deg,yaw_deg; leader: x_m,y_m,z_m,yaw_deg offsets from the path",
+    )
+    asg.add_argument("--transition", type=float, default=0.0, metavar="S", help="seconds to move there smoothly")
+
+    rc = sub.add_parser("reconfigure", help="change the whole formation smoothly")
+    flight_args(rc)
+    rc.add_argument("formation", help="formation YAML")
+    rc.add_argument("--transition", type=float, default=10.0, metavar="S", help="seconds for the change (default 10)")
+
+    pl = sub.add_parser("plot", help="render trajectories.png and errors.png from a tlog")
+    pl.add_argument("tlog")
+    pl.add_argument("--out", metavar="DIR", help="where to write the figures (default: next to the tlog)")
+    return ap
+
+
+def _role_from_args(args, parser):
+    from companion.core.formation import L_ALPHA, L_L, TRACK
+    from companion.protocol import Role
+
+    vals = (0.0, 0.0, 0.0, 0.0)
+    if args.params is not None:
+        try:
+            vals = tuple(float(v) for v in args.params.split(","))
+        except ValueError:
+            vals = ()
+        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+            parser.error(f"--params {args.params!r}: expected four finite comma-separated numbers")
+    elif args.scheme != "leader":
+        parser.error("--params is required for l-alpha and l-l")
+    if not (math.isfinite(args.transition) and args.transition >= 0):
+        parser.error("--transition must be a number >= 0")
+    a, b, c, d = vals
+    if args.scheme == "leader":
+        return Role(TRACK, (), (a, b, c, math.radians(d)), args.transition)
+    if args.scheme == "l-alpha":
+        return Role(L_ALPHA, tuple(args.leader), (a, math.radians(b), c, math.radians(d)), args.transition)
+    return Role(L_L, tuple(args.leader), (a, b, math.radians(c), math.radians(d)), args.transition)
 
 
 def main(argv: list[str] | None = None) -> int:
-    print("heliform-gcs: the ground station is not built yet (issue 5)", file=sys.stderr)
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    if not argv:
+        argv = ["fly"]
+    args = parser.parse_args(argv)
+    from companion.config import ConfigError
+    from companion.link import AddressError
+    from companion.protocol import RoleError
+
+    try:
+        if args.command == "fly":
+            return _fly(args)
+        if args.command == "plot":
+            return _plot(args.tlog, args.out)
+        from groundstation.live import find_flight
+
+        ref = find_flight(args.flight, args.companion, args.vehicle)
+        if args.command == "status":
+            return _status(ref, args)
+        if args.command == "assign":
+            return _assign(ref, args, parser)
+        if args.command == "reconfigure":
+            return _reconfigure(ref, args)
+    except (ConfigError, AddressError, RoleError, ValueError) as exc:
+        print(f"heliform-gcs: {exc}", file=sys.stderr)
+        return 2
+    parser.print_help()
     return 2
+
+
+def _fly(args) -> int:
+    from companion.scenario import load_scenario
+    from groundstation.analysis import print_table
+    from groundstation.flight import FlightError, fly, run_folder
+    from groundstation.formation import formation_of
+
+    scenario = load_scenario(args.scenario)
+    formation = formation_of(scenario)
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ValueError(f"--duration must be > 0 (got {args.duration})")
+    out = run_folder(args.out)
+    print(
+        f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, "
+        f"{'real time' if args.realtime else 'lockstep'}), logs in {out}",
+        flush=True,
+    )
+    try:
+        summary = fly(
+            scenario,
+            formation,
+            out,
+            realtime=args.realtime,
+            duration=args.duration,
+            seed=args.seed,
+            progress=not args.no_progress,
+        )
+    except FlightError as exc:
+        print(f"heliform-gcs: {exc}", file=sys.stderr)
+        return 1
+    print(print_table(summary))
+    status = _plot(str(out / "flight.tlog"), str(out), quiet=True)
+    if summary["interrupted"]:
+        print("heliform-gcs: interrupted; every process stopped, logs kept", file=sys.stderr)
+        return 130
+    return status
+
+
+def _plot(tlog: str, out: str | None, quiet: bool = False) -> int:
+    from pathlib import Path
+
+    if not Path(tlog).exists():
+        print(f"heliform-gcs: {tlog}: no such file", file=sys.stderr)
+        return 2
+    try:
+        from groundstation.plots import render
+    except ImportError:
+        print("heliform-gcs: plots need matplotlib: pip install 'heliform[plot]'", file=sys.stderr)
+        return 0
+    try:
+        paths = render(tlog, out)
+    except ImportError:
+        print("heliform-gcs: plots need matplotlib: pip install 'heliform[plot]'", file=sys.stderr)
+        return 0
+    if not quiet:
+        print("heliform-gcs: wrote " + ", ".join(map(str, paths)))
+    else:
+        print("plots: " + ", ".join(map(str, paths)))
+    return 0
+
+
+def _status(ref, args) -> int:
+    from groundstation.live import format_status, poll_status
+
+    while True:
+        rows = poll_status(ref)
+        if args.json:
+            print(json.dumps({str(k): v for k, v in rows.items()}, indent=1))
+        else:
+            if args.watch:
+                print("\033[2J\033[H", end="")
+            print(format_status(rows), flush=True)
+        if not args.watch:
+            answered = any("mode" in r or "companion" in r for r in rows.values())
+            return 0 if answered else 1
+        try:
+            time.sleep(1.0)
+        except KeyboardInterrupt:
+            return 0
+
+
+def _assign(ref, args, parser) -> int:
+    from companion.protocol import validate_role
+    from groundstation.live import send_roles
+
+    # With a flight file every helicopter is known; with explicit addresses the
+    # companion judges its leaders itself.
+    known = set(ref.companions) if ref.path is not None else None
+    role = validate_role(_role_from_args(args, parser), args.sysid, known)
+    result = send_roles(ref, {args.sysid: role})[args.sysid]
+    print(f"helicopter {args.sysid}: {result}")
+    return 0 if result == "accepted" else 1
+
+
+def _reconfigure(ref, args) -> int:
+    from groundstation.live import reconfigure
+
+    if not (math.isfinite(args.transition) and args.transition >= 0):
+        raise ValueError("--transition must be a number >= 0")
+    sysids = tuple(sorted(ref.companions))
+    formation, results, closest = reconfigure(ref, args.formation, args.transition, sysids)
+    for s, r in sorted(results.items()):
+        print(f"helicopter {s}: {r}")
+    if math.isfinite(closest):
+        print(
+            f"planned: closest pass {closest:.2f} m (minimum {formation.min_separation_m:g} m) over "
+            f"{args.transition:g} s"
+        )
+    return 0 if all(r == "accepted" for r in results.values()) else 1
 
 
 if __name__ == "__main__":

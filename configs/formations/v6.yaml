@@ -1,0 +1,12 @@
+# A V of six opening backwards, 4 m between neighbours along each arm, the
+# leader at the apex; 5 closes the left arm's third place with an l-l link.
+schema: heliform/formation/1
+name: V, 4 m spacing
+min_separation_m: 2.0
+helicopters:
+  1: {role: leader}
+  2: {scheme: l-alpha, leader: 1, l_m: 4.0, alpha_deg: -135, z_m: 0.0, yaw_deg: 0}
+  3: {scheme: l-alpha, leader: 1, l_m: 4.0, alpha_deg: 135, z_m: 0.0, yaw_deg: 0}
+  4: {scheme: l-alpha, leader: 2, l_m: 4.0, alpha_deg: -135, z_m: 0.0, yaw_deg: 0}
+  6: {scheme: l-alpha, leader: 3, l_m: 4.0, alpha_deg: 135, z_m: 0.0, yaw_deg: 0}
+  5: {scheme: l-l, leaders: [4, 2], l1_m: 4.0, l2_m: 6.4, beta_deg: -90, yaw_deg: 0}

@@ -1,0 +1,381 @@
+"""``heliform-gcs fly``: a whole SITL formation flight, end to end.
+
+It validates the scenario and its formation, starts the simulator and one
+companion per helicopter as child processes, assigns every role (retrying
+until each is acknowledged), shows simulated time and the live formation
+error while the flight runs, records every MAVLink message it sees or sends
+in ``flight.tlog``, and at the end (or on Ctrl-C) stops every process it
+started, then writes ``summary.json`` and the plots.
+
+``flight.json`` in the run folder holds the addresses of the running
+flight; ``heliform-gcs status / assign / reconfigure`` read it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from companion.link import Codec, mav, split_frames
+from companion.protocol import GCS_SYSID, ROLE_COMMAND, Role, role_to_command
+from companion.scenario import Scenario
+from groundstation.formation import Formation
+
+GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190
+COMPANION_PORT_OFFSET = 140  # companion N listens on base + 140 + N
+RUNS = Path("runs")
+
+
+class TlogWriter:
+    """MAVLink telemetry log: per frame, a big-endian uint64 of Unix µs and
+    the frame's bytes (what MAVProxy writes and mavlogdump.py reads).
+    Flushed every write: a killed flight keeps every complete message."""
+
+    def __init__(self, path: Path) -> None:
+        self._f = path.open("ab", buffering=0)
+
+    def write(self, data: bytes, when: float | None = None) -> None:
+        stamp = int((time.time() if when is None else when) * 1e6).to_bytes(8, "big")
+        frames = split_frames(data)
+        if frames is None:
+            self._f.write(stamp + data)
+            return
+        self._f.write(b"".join(stamp + data[a:b] for a, b in frames))
+
+    def close(self) -> None:
+        self._f.close()
+
+
+@dataclass
+class GroundLink:
+    """The ground station's socket: receives telemetry and status, sends commands."""
+
+    tlog: TlogWriter | None
+    port: int = 0
+    sock: socket.socket = field(init=False)
+    codec: Codec = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.sock.bind(("127.0.0.1", self.port))
+        except OSError:
+            self.sock.bind(("127.0.0.1", 0))
+        self.sock.setblocking(False)
+        self.port = self.sock.getsockname()[1]
+        self.codec = Codec(GCS_SYSID, GCS_COMPID)
+
+    def send(self, msg, addr: tuple[str, int]) -> None:
+        data = self.codec.encode(msg)
+        if self.tlog is not None:
+            self.tlog.write(data)
+        with contextlib.suppress(OSError):
+            self.sock.sendto(data, addr)
+
+    def drain(self, timeout: float = 0.0) -> list:
+        import select
+
+        out = []
+        end = time.monotonic() + timeout
+        while True:
+            remaining = max(end - time.monotonic(), 0.0)
+            ready, _, _ = select.select([self.sock], [], [], remaining)
+            if not ready:
+                return out
+            for _ in range(1000):
+                try:
+                    data, _ = self.sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                if self.tlog is not None:
+                    self.tlog.write(data)
+                out.extend(self.codec.decode(data))
+            if time.monotonic() >= end:
+                return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def assign_roles(
+    link: GroundLink,
+    roles: dict[int, Role],
+    addrs: dict[int, tuple[str, int]],
+    timeout: float = 15.0,
+    retry_s: float = 0.5,
+) -> dict[int, tuple[int, int]]:
+    """Send every role until acknowledged; returns sysid -> (result, reason)."""
+    pending = dict(roles)
+    results: dict[int, tuple[int, int]] = {}
+    end = time.monotonic() + timeout
+    last = -math.inf
+    while pending and time.monotonic() < end:
+        if time.monotonic() - last >= retry_s:
+            last = time.monotonic()
+            for s, r in pending.items():
+                link.send(role_to_command(r, s), addrs[s])
+        for m in link.drain(0.1):
+            if m.get_type() == "COMMAND_ACK" and m.command == ROLE_COMMAND and m.get_srcSystem() in pending:
+                results[m.get_srcSystem()] = (m.result, m.result_param2)
+                del pending[m.get_srcSystem()]
+    for s in pending:
+        results[s] = (-1, 0)
+    return results
+
+
+def free_base_port(sysids: tuple[int, ...], preferred: int = 14560) -> int:
+    """A base port whose vehicle (base + id) and companion (base + 140 + id)
+    ports are all free: the standard 14560 when it is."""
+    import random
+
+    for base in [preferred] + [random.randrange(20000, 60000, 10) for _ in range(60)]:
+        socks = []
+        try:
+            for p in [base + s for s in sysids] + [base + COMPANION_PORT_OFFSET + s for s in sysids]:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                s.bind(("127.0.0.1", p))
+                socks.append(s)
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise FlightError("no free block of UDP ports on 127.0.0.1 for the vehicles and companions")
+
+
+class Progress:
+    def __init__(self, duration: float, stream=sys.stderr) -> None:
+        self.duration = duration
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.last = -math.inf
+        self.last_line_t = -math.inf
+
+    def show(self, t: float, err: float, final: bool = False) -> None:
+        now = time.monotonic()
+        if not final and now - self.last < (0.25 if self.tty else 10.0):
+            return
+        self.last = now
+        frac = min(max(t / self.duration, 0.0), 1.0) if self.duration > 0 else 1.0
+        bar = "#" * int(30 * frac) + "." * (30 - int(30 * frac))
+        err_txt = f"{err:6.3f} m" if math.isfinite(err) else "   --  "
+        line = f"[{bar}] t = {t:6.1f} / {self.duration:g} s   max formation error {err_txt}"
+        if self.tty:
+            self.stream.write("\r" + line + ("\n" if final else ""))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+
+def run_folder(out: str | None) -> Path:
+    if out:
+        path = Path(out)
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+    RUNS.mkdir(exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = RUNS / stamp
+    k = 1
+    while path.exists():
+        k += 1
+        path = RUNS / f"{stamp}-{k}"
+    path.mkdir()
+    latest = RUNS / "latest"
+    try:
+        if latest.is_symlink() or latest.exists():
+            latest.unlink()
+        latest.symlink_to(path.name)
+    except OSError:
+        pass
+    return path
+
+
+def fly(
+    scenario: Scenario,
+    formation: Formation,
+    out_dir: Path,
+    realtime: bool = False,
+    duration: float | None = None,
+    seed: int | None = None,
+    progress: bool = True,
+) -> dict:
+    """Fly and analyse; returns the summary (also written to out_dir)."""
+    duration = float(duration if duration is not None else scenario.duration_s)
+    seed = scenario.seed if seed is None else seed
+    base = free_base_port(scenario.sysids)
+    tlog = TlogWriter(out_dir / "flight.tlog")
+    link = GroundLink(tlog, 14550)
+    py = sys.executable
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    procs: dict[str, subprocess.Popen] = {}
+    logs = []
+    comp_addr = {s: ("127.0.0.1", base + COMPANION_PORT_OFFSET + s) for s in scenario.sysids}
+    flight_info = {
+        "scenario": scenario.file,
+        "formation": formation.file,
+        "seed": seed,
+        "duration_s": duration,
+        "clock": "realtime" if realtime else "lockstep",
+        "gcs": f"127.0.0.1:{link.port}",
+        "vehicles": {str(s): f"127.0.0.1:{base + s}" for s in scenario.sysids},
+        "companions": {str(s): f"{a[0]}:{a[1]}" for s, a in comp_addr.items()},
+        "min_separation_m": formation.min_separation_m,
+        "pid": os.getpid(),
+    }
+    (out_dir / "flight.json").write_text(json.dumps(flight_info, indent=1))
+    started = time.monotonic()
+
+    def spawn(name: str, args: list[str]) -> None:
+        log = (out_dir / f"{name}.log").open("w")
+        logs.append(log)
+        procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+    interrupted = False
+
+    def _interrupt(signum, frame):
+        nonlocal interrupted
+        interrupted = True
+
+    old_int = signal.signal(signal.SIGINT, _interrupt)
+    old_term = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        sitl = [
+            py,
+            "-m",
+            "sim_backend.cli",
+            scenario.file,
+            "--base-port",
+            str(base),
+            "--out",
+            f"udpout:127.0.0.1:{link.port}",
+            "--duration",
+            str(duration),
+            "--seed",
+            str(seed),
+            "--state-log",
+            str(out_dir / "states.bin"),
+            "--summary",
+            str(out_dir / "sitl.json"),
+        ]
+        sitl += ["--clock", "realtime"] if realtime else ["--clock", "lockstep", "--start-gate"]
+        spawn("sitl", sitl)
+        for s in scenario.sysids:
+            args = [
+                py,
+                "-m",
+                "companion.cli",
+                "--sysid",
+                str(s),
+                "--config",
+                scenario.file,
+                "--vehicle",
+                f"udpout:127.0.0.1:{base + s}",
+                "--listen",
+                f"udpin:127.0.0.1:{comp_addr[s][1]}",
+                "--network",
+                f"udpout:127.0.0.1:{link.port}",
+                "--duration",
+                str(duration),
+                "--summary",
+                str(out_dir / f"companion{s}.json"),
+            ]
+            for o in scenario.sysids:
+                if o != s:
+                    args += ["--network", f"udpout:127.0.0.1:{comp_addr[o][1]}"]
+            if not realtime:
+                args.append("--lockstep")
+            spawn(f"companion{s}", args)
+        # Roles: every companion must acknowledge before the flight can start.
+        results = assign_roles(link, formation.roles, comp_addr, timeout=60.0)
+        refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
+        if refused:
+            raise FlightError(
+                "roles not accepted: "
+                + ", ".join(
+                    f"{s}: {'no answer' if r[0] < 0 else f'denied (reason {r[1]})'}" for s, r in refused.items()
+                )
+            )
+        bar = Progress(duration) if progress else None
+        t_sim, errs = 0.0, {}
+        while procs["sitl"].poll() is None and not interrupted:
+            for m in link.drain(0.2):
+                kind = m.get_type()
+                if kind == "LOCAL_POSITION_NED":
+                    t_sim = max(t_sim, m.time_boot_ms / 1000.0)
+                elif kind == "NAMED_VALUE_FLOAT" and m.name == "ferr_m" and m.get_srcSystem() != formation.leader:
+                    errs[m.get_srcSystem()] = m.value
+            dead = [n for n, p in procs.items() if n != "sitl" and p.poll() not in (None, 0)]
+            if dead:
+                raise FlightError(f"{', '.join(dead)} exited early; see {out_dir}/{dead[0]}.log")
+            if bar is not None:
+                finite = [v for v in errs.values() if math.isfinite(v)]
+                bar.show(t_sim, max(finite) if finite else math.nan)
+        # Let the companions finish their last step and write their summaries.
+        deadline = time.monotonic() + 10
+        for name, p in procs.items():
+            if name != "sitl" and not interrupted:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        link.drain(0.1)
+        if bar is not None:
+            bar.show(t_sim, max([v for v in errs.values() if math.isfinite(v)], default=math.nan), final=True)
+    finally:
+        stop_all(procs)
+        for log in logs:
+            log.close()
+        link.close()
+        tlog.close()
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+    wall = time.monotonic() - started
+    from groundstation.analysis import summarize
+
+    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+class FlightError(RuntimeError):
+    """The flight could not go on; the message says why."""
+
+
+def stop_all(procs: dict[str, subprocess.Popen]) -> None:
+    """SIGTERM every child (its own process group), then SIGKILL what stays."""
+    for p in procs.values():
+        if p.poll() is None:
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except (ProcessLookupError, PermissionError):
+                p.terminate()
+    end = time.monotonic() + 10
+    for p in procs.values():
+        try:
+            p.wait(timeout=max(end - time.monotonic(), 0.1))
+        except subprocess.TimeoutExpired:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except (ProcessLookupError, PermissionError):
+                p.kill()
+            p.wait(timeout=5)
+
+
+def role_table(roles: dict[int, Role]) -> dict[str, dict]:
+    out = {}
+    for s, r in roles.items():
+        out[str(s)] = {"scheme": r.scheme, "leaders": list(r.leaders), "desired": [float(v) for v in r.desired]}
+    return out
+
+
+__all__ = ["FlightError", "GroundLink", "TlogWriter", "assign_roles", "fly", "np", "role_table", "run_folder"]

@@ -1,0 +1,170 @@
+"""Commands against a running flight: status, assign, reconfigure.
+
+A flight is found through its ``flight.json`` (written by ``heliform-gcs
+fly`` into its run folder; ``runs/latest`` by default) or, for helicopters
+flying outside a ``fly``, by explicit ``--companion N=HOST:PORT`` and
+``--vehicle N=HOST:PORT`` addresses. Nothing here is needed for the flight
+to go on: the companions fly without a ground station.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from companion.config import ConfigError
+from companion.link import AddressError, mav, parse_address
+from companion.protocol import REASONS, STATE_NAMES, Role
+from groundstation.flight import GroundLink, assign_roles
+from groundstation.formation import Formation, load_formation, plan_transition
+
+MODES = {0: "STANDBY", 1: "HOVER_HOLD", 2: "OFFBOARD", 3: "LAND"}
+SCHEMES = {0: "track", 1: "l-alpha", 2: "l-l"}
+
+
+@dataclass
+class FlightRef:
+    companions: dict[int, tuple[str, int]]
+    vehicles: dict[int, tuple[str, int]] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+    path: Path | None = None
+
+
+def find_flight(flight: str | None, companions: list[str], vehicles: list[str]) -> FlightRef:
+    """The addresses to talk to; ConfigError/AddressError with a clear message."""
+    if companions:
+        return FlightRef(_pairs(companions, "--companion"), _pairs(vehicles, "--vehicle"))
+    folder = Path(flight) if flight else Path("runs") / "latest"
+    path = folder / "flight.json" if folder.is_dir() or not folder.suffix else folder
+    if not path.exists():
+        raise ConfigError(
+            f"{path}: no running flight found here (start one with 'heliform-gcs fly', or pass "
+            "--flight DIR or --companion N=HOST:PORT)"
+        )
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise ConfigError(f"{path}: not a flight file: {exc}") from None
+
+    def conv(d: dict) -> dict[int, tuple[str, int]]:
+        return {int(k): parse_address(v).sockaddr for k, v in d.items()}
+
+    return FlightRef(conv(info["companions"]), conv(info.get("vehicles", {})), info, path)
+
+
+def _pairs(items: list[str], flag: str) -> dict[int, tuple[str, int]]:
+    out = {}
+    for item in items:
+        sysid, sep, addr = item.partition("=")
+        if not sep or not sysid.strip().isdigit():
+            raise AddressError(f"{flag} {item!r}: expected SYSID=HOST:PORT")
+        out[int(sysid)] = parse_address(addr).sockaddr
+    return out
+
+
+def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
+    """One look at every helicopter: its vehicle's heartbeat and its
+    companion's status values."""
+    link = GroundLink(None, 0)
+    try:
+        hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
+        for addr in list(ref.companions.values()) + list(ref.vehicles.values()):
+            link.send(hb, addr)
+        rows: dict[int, dict] = {s: {} for s in sorted(set(ref.companions) | set(ref.vehicles))}
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            for m in link.drain(0.1):
+                s = m.get_srcSystem()
+                row = rows.setdefault(s, {})
+                kind = m.get_type()
+                comp = m.get_srcComponent()
+                if comp == 1:
+                    row["vehicle_seen"] = time.monotonic()
+                    if kind == "HEARTBEAT":
+                        row["mode"] = MODES.get(m.custom_mode, str(m.custom_mode))
+                        row["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                    elif kind == "LOCAL_POSITION_NED":
+                        row["t_s"] = m.time_boot_ms / 1000.0
+                elif kind in ("NAMED_VALUE_FLOAT", "NAMED_VALUE_INT"):
+                    row.setdefault("companion", {})[m.name] = m.value
+                    row["companion_seen"] = time.monotonic()
+        now = time.monotonic()
+        for row in rows.values():
+            for key in ("vehicle_seen", "companion_seen"):
+                if key in row:
+                    row[key.replace("_seen", "_age_s")] = round(now - row.pop(key), 2)
+        return rows
+    finally:
+        link.close()
+
+
+def format_status(rows: dict[int, dict]) -> str:
+    lines = [
+        f"{'heli':>4} {'mode':10} {'armed':5} {'link s':>6} {'companion':18} {'role':18} {'error m':>7} {'solve us':>8}"
+    ]
+    for s, r in sorted(rows.items()):
+        c = r.get("companion", {})
+        role = "-"
+        if "role" in c and c["role"] >= 0:
+            leaders = [int(v) for v in (c.get("lead1", 0), c.get("lead2", 0)) if v]
+            role = SCHEMES.get(int(c["role"]), "?") + (f" of {','.join(map(str, leaders))}" if leaders else "")
+        state = STATE_NAMES.get(int(c["cstate"]), "?") if "cstate" in c else "no answer"
+        err = c.get("ferr_m", math.nan)
+        sol = c.get("solve_us", math.nan)
+        link = r.get("vehicle_age_s")
+        lines.append(
+            f"{s:>4} {r.get('mode', 'no answer'):10} {'yes' if r.get('armed') else 'no':5} "
+            f"{(f'{link:.1f}' if link is not None else '-'):>6} {state:18} {role:18} "
+            f"{(f'{err:.3f}' if math.isfinite(err) else '-'):>7} "
+            f"{(f'{sol:.0f}' if math.isfinite(sol) else '-'):>8}"
+        )
+    return "\n".join(lines)
+
+
+def send_roles(ref: FlightRef, roles: dict[int, Role], timeout: float = 5.0) -> dict[int, str]:
+    """Each role until acknowledged; sysid -> 'accepted' or the reason."""
+    missing = [s for s in roles if s not in ref.companions]
+    if missing:
+        raise AddressError(f"no companion address for helicopter(s) {missing}")
+    link = GroundLink(None, 0)
+    try:
+        res = assign_roles(link, roles, ref.companions, timeout=timeout)
+    finally:
+        link.close()
+    out = {}
+    for s, (result, code) in res.items():
+        if result == mav.MAV_RESULT_ACCEPTED:
+            out[s] = "accepted"
+        elif result < 0:
+            out[s] = "no answer"
+        else:
+            out[s] = f"refused: {REASONS.get(code, f'reason {code}')}"
+    return out
+
+
+def reconfigure(
+    ref: FlightRef, formation_path: str, transition_s: float, sysids: tuple[int, ...]
+) -> tuple[Formation, dict[int, str], float]:
+    """Validate, plan and send a new formation; returns (formation, results, closest pass)."""
+    new = load_formation(formation_path, sysids)
+    old_path = ref.info.get("formation")
+    closest = math.nan
+    if old_path:
+        old = load_formation(old_path, sysids)
+        closest, (t, a, b) = plan_transition(old, new, transition_s)
+        if closest < new.min_separation_m:
+            raise ConfigError(
+                f"{formation_path}: going there from {Path(old_path).name} brings helicopters {a} and "
+                f"{b} to {closest:.2f} m ({t:.1f} s into the change), below min_separation_m = "
+                f"{new.min_separation_m:g}; choose another order of the helicopters"
+            )
+    roles = {s: Role(r.scheme, r.leaders, r.desired, transition_s) for s, r in new.roles.items()}
+    results = send_roles(ref, roles)
+    if ref.path is not None and all(v == "accepted" for v in results.values()):
+        info = dict(ref.info)
+        info["formation"] = str(Path(formation_path).resolve())
+        ref.path.write_text(json.dumps(info, indent=1))
+    return new, results, closest
