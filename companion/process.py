@@ -175,6 +175,7 @@ class Companion:
         self.x: np.ndarray | None = None
         self.t = 0.0
         self.state_wall = -math.inf
+        self.link_wall = -math.inf
         self.vehicle_mode = -1
         self.vehicle_armed = False
         self.vehicle_heard = -math.inf
@@ -184,6 +185,7 @@ class Companion:
         self.leaders: dict[int, LeaderData] = {}
         self.role: Role | None = None
         self.pending_role: Role | None = None
+        self._retry_t: float | None = None
         self.role_t0 = 0.0  # the path's time origin for TRACK
         self.controller = None
         self.state = WAITING
@@ -407,6 +409,9 @@ class Companion:
             kind = m.get_type()
             if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
                 ms = m.time_boot_ms
+                # The link is alive even when the simulated clock stands still
+                # (a lockstep start gate repeats t = 0): only a new time is a new state.
+                self.link_wall = time.monotonic()
                 if ms <= self.last_ms:
                     continue
                 slot = self.pending.setdefault(ms, [None, None])
@@ -495,6 +500,15 @@ class Companion:
         nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
         return nodes, rates, ages
 
+    def _leader_inputs_ready(self) -> bool:
+        if self.role is None or self.role.scheme == TRACK:
+            return True
+        t_us = round(self.t * 1e6)
+        return all(
+            s in self.leaders and self.leaders[s].t_us >= t_us - self.o.leader_timeout_s * 1e6
+            for s in self.role.leaders
+        )
+
     def _wait_for_leaders(self) -> None:
         """Lockstep: each leader's state of this step, or give up after a bound."""
         if self.role is None or self.role.scheme == TRACK:
@@ -509,6 +523,7 @@ class Companion:
             if remaining <= 0:
                 self.counters["lockstep_leader_misses"] += 1
                 return
+            self._subscribe(time.monotonic())  # the first step: the stream may not be asked for yet
             self._pump(min(remaining, 0.05))
 
     def _obstacles(self, n_steps: int, dtau: float) -> np.ndarray | None:
@@ -534,7 +549,9 @@ class Companion:
         if inputs is None:
             self._hold(HOLD_LEADER_LOST)
             self._command(self._u_trim, stamp_ms)
+            self._retry_t = self.t  # solve this step again if its leader data still comes
             return
+        self._retry_t = None
         nodes, rates, ages = inputs
         if self.state in (HOLD_LEADER_LOST, HOLD_REINIT):
             if self.state == HOLD_LEADER_LOST or time.monotonic() - self.hold_since > 0.5:
@@ -606,7 +623,7 @@ class Companion:
             )
             self._to_vehicle(hb)
             self._broadcast(self.codec.encode(hb))
-        if self.x is not None and now - self.state_wall > self.o.vehicle_timeout_s:
+        if self.x is not None and now - self.link_wall > self.o.vehicle_timeout_s:
             if self.state != VEHICLE_LOST:
                 self.state = VEHICLE_LOST
                 self.counters["vehicle_lost"] += 1
@@ -623,7 +640,7 @@ class Companion:
         if (
             self.role is not None
             and self.x is not None
-            and now - self.state_wall < self.o.vehicle_timeout_s
+            and now - self.link_wall < self.o.vehicle_timeout_s
             and (have_leaders or self.want_mode != OFFBOARD)
         ):
             ok = self.vehicle_mode == self.want_mode and (self.vehicle_armed or self.want_mode != OFFBOARD)
@@ -726,6 +743,10 @@ class Companion:
                 break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.x is not None else 0.1):
                 self._control(self.state_wall)
+            elif self._retry_t == self.t and self._leader_inputs_ready():
+                # The clock stands still (a lockstep start gate) and the leader
+                # data for this step has now come: solve it.
+                self._control(self.state_wall)
             self._housekeeping(time.monotonic())
         return self.summary()
 
@@ -736,6 +757,7 @@ class Companion:
         return {
             "sysid": self.o.sysid,
             "t": self.t,
+            "cpu_s": time.process_time(),
             "state": STATE_NAMES[self.state],
             "role": None
             if self.role is None

@@ -298,6 +298,7 @@ class Simulator:
             "wall_time_s": wall,
             "sim_to_wall": self.t / flying if flying > 0 else math.nan,
             "steps": self.step_index,
+            "cpu_s": time.process_time(),
             "counters": dict(self.counters),
             "vehicles": per_vehicle,
         }

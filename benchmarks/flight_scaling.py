@@ -1,0 +1,143 @@
+"""Lockstep formation flights of 6, 12, 24 and 48 helicopters (issue 5).
+
+    python benchmarks/flight_scaling.py [--sizes 6,12,24,48] [--duration 10]
+
+Each size is a generated triangular mesh (rows of 1, 2, 3, ... helicopters,
+4 m apart; the two ends of each row follow the row ahead with l-alpha links,
+the inner ones with l-l links to their two neighbours ahead), flown by
+``heliform-gcs fly`` exactly as a user would (one simulator process, one
+companion process per helicopter). Reported: wall time, simulated over wall
+time while flying, and CPU seconds per helicopter per simulated second
+(companions and simulator, from their own summaries).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def mesh(n: int, spacing: float = 4.0) -> tuple[list[dict], dict]:
+    """(vehicles, formation) of a triangular mesh of n helicopters."""
+    rows, k = [], 1
+    while sum(len(r) for r in rows) < n:
+        size = min(len(rows) + 1, n - sum(len(r) for r in rows))
+        rows.append(list(range(k, k + size)))
+        k += size
+    helis: dict = {1: {"role": "leader"}}
+    h = spacing * math.cos(math.pi / 6)
+    vehicles = []
+    for r, row in enumerate(rows):
+        for j, s in enumerate(row):
+            east = (j - r / 2) * spacing
+            vehicles.append(
+                {"sysid": s, "north_m": -r * h + 0.3, "east_m": east - 0.3, "down_m": -10.0 - 0.2 * (j % 2)}
+            )
+            if r == 0:
+                continue
+            ahead = rows[r - 1]
+            if j == 0:
+                helis[s] = {"scheme": "l-alpha", "leader": ahead[0], "l_m": spacing, "alpha_deg": -150}
+            elif j == len(row) - 1 and j >= len(ahead):
+                helis[s] = {"scheme": "l-alpha", "leader": ahead[-1], "l_m": spacing, "alpha_deg": 150}
+            else:
+                helis[s] = {
+                    "scheme": "l-l",
+                    "leaders": [ahead[j - 1], ahead[j]],
+                    "l1_m": spacing,
+                    "l2_m": spacing,
+                    "beta_deg": 90,
+                }
+    formation = {
+        "schema": "heliform/formation/1",
+        "name": f"mesh of {n}",
+        "min_separation_m": 2.0,
+        "helicopters": helis,
+    }
+    return vehicles, formation
+
+
+def run(n: int, duration: float, folder: Path) -> dict:
+    vehicles, formation = mesh(n)
+    scenario = {
+        "schema": "heliform/scenario/1",
+        "name": f"mesh of {n}",
+        "helicopter": str(ROOT / "configs/ikarus_eco.yaml"),
+        "seed": 1,
+        "duration_s": duration,
+        "group_leader": 1,
+        "formation": formation,
+        "path": {"waypoints_m": [[0.3, -0.3, -10], [200, -0.3, -10]], "speed_mps": 1.5},
+        "vehicles": vehicles,
+        "uncertainty": {"followers_pct": 20},
+        "wind": {"turbulence": {"std_n": 0.1, "time_constant_s": 2.0}},
+    }
+    path = folder / f"mesh{n}.yaml"
+    path.write_text(yaml.safe_dump(scenario))
+    out = folder / f"run{n}"
+    t0 = time.monotonic()
+    res = subprocess.run(
+        [sys.executable, "-m", "groundstation.cli", "fly", str(path), "--out", str(out), "--no-progress"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=3600,
+    )
+    wall = time.monotonic() - t0
+    if res.returncode != 0:
+        return {"helicopters": n, "error": res.stderr[-500:]}
+    summary = json.loads((out / "summary.json").read_text())
+    sitl = json.loads((out / "sitl.json").read_text())
+    cpu = sitl.get("cpu_s", 0.0) + sum(
+        json.loads((out / f"companion{s}.json").read_text()).get("cpu_s", 0.0) for s in range(1, n + 1)
+    )
+    worst = max((h.get("formation_error", {}).get("last_m") or 0.0) for h in summary["helicopters"].values())
+    return {
+        "helicopters": n,
+        "wall_s": wall,
+        "sim_s": summary["simulated_s"],
+        "sim_to_wall_flying": sitl["sim_to_wall"],
+        "cpu_s_per_heli_per_sim_s": cpu / n / summary["simulated_s"],
+        "lockstep_misses": summary["lockstep_misses"],
+        "worst_final_error_m": worst,
+    }
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="6,12,24,48")
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--json", metavar="FILE")
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in (int(v) for v in args.sizes.split(",")):
+            row = run(n, args.duration, Path(tmp))
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    print(f"\n{'helis':>5} {'wall s':>7} {'sim/wall flying':>15} {'CPU s per heli per sim s':>25} {'misses':>6}")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['helicopters']:5d} failed: {r['error']}")
+            continue
+        print(
+            f"{r['helicopters']:5d} {r['wall_s']:7.1f} {r['sim_to_wall_flying']:15.2f} "
+            f"{r['cpu_s_per_heli_per_sim_s']:25.3f} {r['lockstep_misses']:6d}"
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
