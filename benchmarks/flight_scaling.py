@@ -118,11 +118,14 @@ def main() -> int:
     ap.add_argument("--sizes", default="6,12,24,48")
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--keep", metavar="DIR", help="keep the flights' folders here")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(args.keep) if args.keep else Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
         for n in (int(v) for v in args.sizes.split(",")):
-            row = run(n, args.duration, Path(tmp))
+            row = run(n, args.duration, folder)
             rows.append(row)
             print(json.dumps(row), flush=True)
     print(f"\n{'helis':>5} {'wall s':>7} {'sim/wall flying':>15} {'CPU s per heli per sim s':>25} {'misses':>6}")

@@ -300,18 +300,23 @@ class Companion:
         except OSError:
             self.counters["tx_errors"] += 1
 
-    def _broadcast(self, data: bytes) -> None:
-        for a in self.o.network:
+    def _broadcast(self, data: bytes, ground_only: bool = False) -> None:
+        """To every --network entry and every ground station heard. With
+        ``ground_only`` (status, texts) not to entries known to be other
+        companions: a follower gets its leaders' states by subscription, and
+        5 Hz of status to every peer would make the group's traffic grow as
+        N^2 (the 48-helicopter benchmark decoded ~4,700 status messages per
+        second per companion before this)."""
+        peers = set(self.peer_addr.values()) - self._gcs_network if ground_only else set()
+        sent = set()
+        for a in [n.sockaddr for n in self.o.network] + list(self.gcs_addrs):
+            if a in sent or a in peers:
+                continue
+            sent.add(a)
             try:
-                self.net_sock.sendto(data, a.sockaddr)
+                self.net_sock.sendto(data, a)
             except OSError:
                 self.counters["tx_errors"] += 1
-        for a in self.gcs_addrs:
-            if a not in {n.sockaddr for n in self.o.network}:
-                try:
-                    self.net_sock.sendto(data, a)
-                except OSError:
-                    self.counters["tx_errors"] += 1
 
     def _publish_state(self, data: bytes) -> None:
         """The state at the control rate, to whoever subscribed to it (its
@@ -380,7 +385,7 @@ class Companion:
         msg = mav.MAVLink_statustext_message(severity, text[:50].encode())
         if addr is not None:
             self._send(msg, addr)
-        self._broadcast(self.codec.encode(msg))
+        self._broadcast(self.codec.encode(msg), ground_only=True)
 
     def _pump(self, timeout: float) -> bool:
         """Handle what arrives within ``timeout``; True if a new own state came."""
@@ -722,7 +727,7 @@ class Companion:
         frames += [
             self.codec.encode(mav.MAVLink_named_value_int_message(ms, k.encode(), int(v))) for k, v in ints.items()
         ]
-        self._broadcast(b"".join(frames))
+        self._broadcast(b"".join(frames), ground_only=True)
 
     # ------------------------------------------------------------ loop
 
