@@ -64,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--duration", type=float, metavar="S", help="stop at this vehicle time")
     ap.add_argument("--summary", metavar="FILE", help="write the loop statistics and counters as JSON at exit")
+    from companion.link import add_signing_arguments
+
+    add_signing_arguments(ap)
     return ap
 
 
@@ -99,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from companion.config import ConfigError
-    from companion.link import AddressError, parse_address
+    from companion.link import AddressError, KeyFileError, parse_address, signing_from_args
     from companion.protocol import RoleError, validate_role
 
     if not 1 <= args.sysid <= 250:
@@ -136,9 +139,10 @@ def main(argv: list[str] | None = None) -> int:
             leader_timeout_s=args.leader_timeout,
             initial_role=role,
             known_sysids=tuple(sorted(known)),
+            signing=signing_from_args(args),
         )
         companion = Companion(options)
-    except (ConfigError, AddressError, RoleError, ValueError) as exc:
+    except (ConfigError, AddressError, KeyFileError, RoleError, ValueError) as exc:
         print(f"heliform-companion: {exc}", file=sys.stderr)
         return 2
 

@@ -11,15 +11,26 @@ MAVProxy and ArduPilot's SITL write them:
 
 A datagram is parsed on its own: a truncated or corrupt frame never leaks
 into the next datagram, and every rejection is counted by reason.
+
+MAVLink 2 signing (docs/security.md): with a :class:`Signing` every frame
+sent is signed, and a frame received is accepted only with a good signature
+and a timestamp newer than the last one of its stream (link id, system,
+component) -- or, unsigned, when the policy lets read-only requests in.
+The signature is checked before the stream's timestamp moves, so a forged
+frame with a far-future timestamp cannot lock the real sender out.
 """
 
 from __future__ import annotations
 
+import hashlib
 import ipaddress
+import os
 import socket
+import stat
 import struct
+import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from pymavlink.dialects.v20 import common as mavlink2
@@ -96,6 +107,113 @@ class AddressError(ValueError):
     """An address that cannot be used; the message says which and why."""
 
 
+class KeyFileError(ValueError):
+    """A signing key file that cannot be used; the message says why."""
+
+
+# MAVLink 2 signing: timestamps count 10 µs since 2015-01-01 00:00 UTC, and
+# a stream never seen before is accepted only if at most a minute behind.
+SIGNING_EPOCH_S = 1420070400
+SIGNING_NEW_STREAM_S = 60.0
+
+# Unsigned requests that only read (``allow_unsigned_readonly``): enough for
+# MAVProxy or QGroundControl without the key to connect and watch. Nothing
+# here arms, changes mode, commands actuators, assigns roles or subscribes.
+READONLY_MSGIDS = frozenset(
+    {
+        mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_LIST,
+        mavlink2.MAVLINK_MSG_ID_PARAM_REQUEST_READ,
+        mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,
+        mavlink2.MAVLINK_MSG_ID_TIMESYNC,
+        mavlink2.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+    }
+)
+READONLY_COMMANDS = frozenset({mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
+
+
+def signing_timestamp(now: float | None = None) -> int:
+    """The MAVLink 2 signing timestamp of a Unix time (10 µs units)."""
+    return int(((time.time() if now is None else now) - SIGNING_EPOCH_S) * 1e5)
+
+
+def key_from_passphrase(passphrase: str) -> bytes:
+    """The 32-byte key MAVProxy's ``signing setup``/``signing key`` derive."""
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def load_signing_key(path: str | os.PathLike) -> bytes:
+    """A 32-byte key from a file: 32 raw bytes (``heliform-gcs keygen``), 64
+    hex digits, or a passphrase line hashed with SHA-256 as MAVProxy does.
+    Refuses a file others can read, as ssh does; raises KeyFileError."""
+    where = str(path)
+    try:
+        st = os.stat(path)
+        data = _read_small(path)
+    except OSError as exc:
+        raise KeyFileError(f"{where}: cannot read the signing key: {exc.strerror or exc}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"{where}: the signing key must be a regular file")
+    if st.st_mode & 0o077:
+        raise KeyFileError(
+            f"{where}: permissions {stat.S_IMODE(st.st_mode):04o} let others read the signing key; "
+            f"run chmod 600 {where}"
+        )
+    if len(data) == 32:
+        return bytes(data)
+    try:
+        text = data.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise KeyFileError(f"{where}: {len(data)} bytes: not a 32-byte key, hex digits or a passphrase") from None
+    if not text:
+        raise KeyFileError(f"{where}: the signing key file is empty")
+    if len(text) == 64 and all(c in "0123456789abcdefABCDEF" for c in text):
+        return bytes.fromhex(text)
+    return key_from_passphrase(text)
+
+
+def _read_small(path: str | os.PathLike) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(4097)
+
+
+def write_signing_key(path: str | os.PathLike, key: bytes, force: bool = False) -> None:
+    """Write a 32-byte key readable by its owner only; raises KeyFileError."""
+    if len(key) != 32:
+        raise KeyFileError(f"{path}: a signing key is 32 bytes, got {len(key)}")
+    flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if force else os.O_EXCL)
+    try:
+        fd = os.open(path, flags, 0o600)
+    except FileExistsError:
+        raise KeyFileError(f"{path}: exists; keep it, or overwrite it with --force") from None
+    except OSError as exc:
+        raise KeyFileError(f"{path}: cannot write the signing key: {exc.strerror or exc}") from None
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, key)
+    finally:
+        os.close(fd)
+
+
+def key_fingerprint(key: bytes) -> str:
+    """A short name for a key, safe to print: compare it across boards."""
+    return hashlib.sha256(b"heliform-key-id" + key).hexdigest()[:16]
+
+
+@dataclass(frozen=True)
+class Signing:
+    """MAVLink 2 signing of one process: the key and what unsigned frames
+    may still come in (read-only requests, by an explicit option)."""
+
+    key: bytes
+    allow_unsigned_readonly: bool = False
+    link_id: int = field(default_factory=lambda: os.urandom(1)[0])
+
+    def __post_init__(self) -> None:
+        if len(self.key) != 32:
+            raise KeyFileError(f"a signing key is 32 bytes, got {len(self.key)}")
+
+
 @dataclass(frozen=True)
 class Address:
     mode: str  # "in" (bind and listen) or "out" (send to)
@@ -139,25 +257,50 @@ def parse_address(text: str) -> Address:
     return Address(mode, host, port)
 
 
+# Every reason a Codec drops a frame, as counter keys.
+REJECTIONS = ("bad_crc", "unknown_id", "truncated", "malformed", "bad_signature", "replay", "unsigned_rejected")
+
+
 class Codec:
     """One MAVLink system's encoder and a per-datagram parser with counters.
 
     ``counters`` keys: ``rx_datagrams``, ``rx_messages``, ``bad_crc``,
-    ``unknown_id``, ``truncated``, ``malformed``, ``tx_messages``.
+    ``unknown_id``, ``truncated``, ``malformed``, ``tx_messages``; with
+    signing also ``bad_signature``, ``replay`` (a timestamp not newer than
+    its stream's, or a new stream more than a minute old),
+    ``unsigned_rejected`` and ``unsigned_accepted`` (read-only requests let
+    in by the policy).
     """
 
-    def __init__(self, sysid: int, compid: int = 1) -> None:
+    def __init__(self, sysid: int, compid: int = 1, signing: Signing | None = None) -> None:
         self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
+        # Frames are parsed by a second MAVLink object that holds no key:
+        # signatures and replays are checked here (``_admit``), in an order
+        # pymavlink does not use (signature first, then the timestamp).
+        self._rx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx.robust_parsing = True
         self.sysid = sysid
         self.compid = compid
         self.counters: Counter[str] = Counter()
+        self.signing = signing
+        self._streams: dict[tuple[int, int, int], int] = {}
+        self._newest = 0  # the newest good timestamp seen, ours included
+        if signing is not None:
+            sg = self.mav.signing
+            sg.secret_key = signing.key
+            sg.link_id = signing.link_id
+            sg.sign_outgoing = True
+            sg.timestamp = signing_timestamp()
 
     def encode(self, msg: Any) -> bytes:
         """One frame, with the sequence number advanced as MAVLink.send does
-        (receivers count lost packets by its gaps)."""
+        (receivers count lost packets by its gaps); signed with a timestamp
+        that never goes back and never falls behind the clock."""
         self.counters["tx_messages"] += 1
         mav_ = self.mav
+        if self.signing is not None:
+            mav_.signing.timestamp = max(mav_.signing.timestamp, signing_timestamp())
         buf = msg.pack(mav_)
         mav_.seq = (mav_.seq + 1) % 256
         mav_.total_packets_sent += 1
@@ -169,11 +312,10 @@ class Codec:
         message object: the simulator sends two of these per vehicle per
         step. Only for messages of scalar fields whose wire order is their
         declaration order (checked); signing falls back to pymavlink."""
+        if self.signing is not None:
+            return self.encode(cls(*values))
         self.counters["tx_messages"] += 1
         mav_ = self.mav
-        if mav_.signing.sign_outgoing:
-            self.counters["tx_messages"] -= 1
-            return self.encode(cls(*values))
         spec = _SCALAR_SPECS.get(cls)
         if spec is None:
             if list(cls.fieldnames) != list(cls.ordered_fieldnames) or any(cls.array_lengths):
@@ -208,21 +350,26 @@ class Codec:
         out = []
         for a, b in frames:
             frame = datagram[a:b]
-            if frame[0] == 0xFD and frame[2] == 0:
+            m = None
+            if frame[0] == 0xFD and frame[2] & ~1 == 0:
                 plan = _FAST_DECODE.get(frame[7] | frame[8] << 8 | frame[9] << 16)
                 if plan is not None:
-                    out.extend(self._decode_fast(frame, plan))
+                    m = self._decode_fast(frame, plan)
+                    if m is None:
+                        continue
+            if m is None:
+                try:
+                    m = self._rx.decode(bytearray(frame))
+                except mavlink2.MAVError as exc:
+                    self._count_reason(str(exc))
                     continue
-            try:
-                m = self.mav.decode(bytearray(frame))
-            except mavlink2.MAVError as exc:
-                self._count_reason(str(exc))
-                continue
-            except Exception:
-                self.counters["malformed"] += 1
-                continue
-            if isinstance(m, mavlink2.MAVLink_unknown):
-                self.counters["unknown_id"] += 1
+                except Exception:
+                    self.counters["malformed"] += 1
+                    continue
+                if isinstance(m, mavlink2.MAVLink_unknown):
+                    self.counters["unknown_id"] += 1
+                    continue
+            if self.signing is not None and not self._admit(m, frame):
                 continue
             self.counters["rx_messages"] += 1
             out.append(m)
@@ -230,7 +377,7 @@ class Codec:
 
     def _decode_stream(self, datagram: bytes) -> list[Any]:
         out = []
-        parser = self.mav
+        parser = self._rx
         try:
             msgs = parser.parse_buffer(datagram) or []
         except Exception:
@@ -244,6 +391,8 @@ class Codec:
             if kind == "UNKNOWN" or isinstance(m, mavlink2.MAVLink_unknown):
                 self.counters["unknown_id"] += 1
                 continue
+            if self.signing is not None and not self._admit(m, bytes(m.get_msgbuf())):
+                continue
             out.append(m)
         self.counters["rx_messages"] += len(out)
         # A frame cut short by the end of the datagram stays in the parser's
@@ -256,34 +405,56 @@ class Codec:
             parser.have_prefix_error = False
         return out
 
-    def _decode_fast(self, datagram: bytes, plan: tuple) -> list[Any]:
-        """An unsigned MAVLink 2 frame of a hot message (the state and
-        actuator messages sent at 100 Hz): the same checks and result as
-        pymavlink's decoder (a differential test holds them together)."""
+    def _admit(self, m: Any, frame: bytes) -> bool:
+        """Signing policy for one CRC-valid frame: a good signature and a
+        fresh timestamp, or an unsigned read-only request if allowed."""
+        signed = frame[0] == 0xFD and frame[2] & 1 and len(frame) >= 25
+        if not signed:
+            if self.signing.allow_unsigned_readonly and _is_readonly(m):
+                self.counters["unsigned_accepted"] += 1
+                return True
+            self.counters["unsigned_rejected"] += 1
+            return False
+        sig = hashlib.sha256(self.signing.key + frame[:-6]).digest()[:6]
+        if sig != frame[-6:]:
+            self.counters["bad_signature"] += 1
+            return False
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (frame[-13], frame[5], frame[6])
+        last = self._streams.get(stream)
+        now = max(self._newest, signing_timestamp())
+        if (last is not None and stamp <= last) or (last is None and stamp < now - int(SIGNING_NEW_STREAM_S * 1e5)):
+            self.counters["replay"] += 1
+            return False
+        self._streams[stream] = stamp
+        self._newest = max(self._newest, stamp)
+        m._signed = True
+        return True
+
+    def _decode_fast(self, frame: bytes, plan: tuple) -> Any | None:
+        """A MAVLink 2 frame of a hot message (the state and actuator
+        messages sent at 100 Hz): the same checks and result as pymavlink's
+        decoder (a differential test holds them together); None if rejected."""
         cls, unpacker, crc_extra, fields = plan
-        plen = datagram[1]
-        msgid = datagram[7] | datagram[8] << 8 | datagram[9] << 16
-        if self.mav.signing.secret_key is not None:  # signing is verified by pymavlink only
-            try:
-                m = self.mav.decode(bytearray(datagram))
-            except mavlink2.MAVError as exc:
-                self._count_reason(str(exc))
-                return []
-            self.counters["rx_messages"] += 1
-            return [m]
-        if _crc(datagram[1 : 10 + plen] + bytes((crc_extra,))) != (datagram[-2] | datagram[-1] << 8):
+        plen = frame[1]
+        end = 10 + plen
+        if len(frame) != end + 2 + (13 if frame[2] & 1 else 0):
+            self.counters["malformed"] += 1
+            return None
+        if _crc(frame[1:end] + bytes((crc_extra,))) != (frame[end] | frame[end + 1] << 8):
             self.counters["bad_crc"] += 1
-            return []
-        payload = datagram[10 : 10 + plen]
+            return None
+        payload = frame[10:end]
         if plen < unpacker.size:
             payload = payload + bytes(unpacker.size - plen)
         t = unpacker.unpack(payload[: unpacker.size])
         m = cls(*[t[a] if length == 1 else list(t[a : a + length]) for a, length in fields])
-        m._header = mavlink2.MAVLink_header(msgid, 0, datagram[3], plen, datagram[4], datagram[5], datagram[6])
+        msgid = frame[7] | frame[8] << 8 | frame[9] << 16
+        m._header = mavlink2.MAVLink_header(msgid, frame[2], frame[3], plen, frame[4], frame[5], frame[6])
         m._payload = payload[:plen]
-        m._crc = datagram[-2] | datagram[-1] << 8
-        self.counters["rx_messages"] += 1
-        return [m]
+        m._crc = frame[end] | frame[end + 1] << 8
+        m._msgbuf = bytearray(frame)
+        return m
 
     def _count_reason(self, reason: str) -> None:
         if "CRC" in reason:
@@ -294,6 +465,16 @@ class Codec:
             self.counters["unknown_id"] += 1
         else:
             self.counters["malformed"] += 1
+
+
+def _is_readonly(m: Any) -> bool:
+    """Whether an unsigned message only asks to read (READONLY_MSGIDS)."""
+    msgid = m.get_msgId()
+    if msgid in READONLY_MSGIDS:
+        return True
+    if msgid in (mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, mavlink2.MAVLINK_MSG_ID_COMMAND_INT):
+        return m.command in READONLY_COMMANDS
+    return False
 
 
 def udp_socket(bind: tuple[str, int] | None = None, buffer_bytes: int = 1 << 20) -> socket.socket:
@@ -309,3 +490,27 @@ def udp_socket(bind: tuple[str, int] | None = None, buffer_bytes: int = 1 << 20)
         where = f"{bind[0]}:{bind[1]}" if bind else "an ephemeral port"
         raise AddressError(f"cannot bind UDP {where}: {exc.strerror or exc}") from None
     return s
+
+
+def add_signing_arguments(ap: Any) -> None:
+    """``--signing-key`` and ``--allow-unsigned-readonly`` on an argparse
+    parser; every heliform command that talks MAVLink takes the same two."""
+    ap.add_argument(
+        "--signing-key",
+        metavar="FILE",
+        help="sign every message with this MAVLink 2 key and accept only signed ones (heliform-gcs keygen)",
+    )
+    ap.add_argument(
+        "--allow-unsigned-readonly",
+        action="store_true",
+        help="with --signing-key: still answer unsigned read-only requests (a MAVProxy or QGC without the key)",
+    )
+
+
+def signing_from_args(args: Any) -> Signing | None:
+    """The Signing the two options above ask for; raises KeyFileError."""
+    if args.signing_key is None:
+        if args.allow_unsigned_readonly:
+            raise KeyFileError("--allow-unsigned-readonly needs --signing-key")
+        return None
+    return Signing(load_signing_key(args.signing_key), allow_unsigned_readonly=args.allow_unsigned_readonly)

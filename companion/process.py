@@ -36,7 +36,7 @@ from companion.core.formation import L_L, TRACK, error_into, formation_output
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
-from companion.link import Address, Codec, mav, udp_socket
+from companion.link import Address, Codec, Signing, mav, udp_socket
 from companion.path import VirtualLeader
 from companion.protocol import (
     COMPANION_COMPID,
@@ -75,6 +75,7 @@ class CompanionOptions:
     initial_role: Role | None = None
     known_sysids: tuple[int, ...] = ()
     collision_radius_m: float | None = None  # None: the controller config's
+    signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
 
 
 def odometry_to_state(m) -> np.ndarray:
@@ -159,7 +160,7 @@ class Companion:
         self.params = sc.params
         self.config = sc.controller
         self.period = 1.0 / sc.control_rate_hz
-        self.codec = Codec(options.sysid, COMPANION_COMPID)
+        self.codec = Codec(options.sysid, COMPANION_COMPID, options.signing)
         self.vehicle_sock = udp_socket(None)
         self.net_sock = udp_socket(options.listen.sockaddr)
         self.sel = selectors.DefaultSelector()

@@ -5,6 +5,10 @@
     heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
     heliform-gcs reconfigure FORMATION.yaml [--transition S]
     heliform-gcs plot flight.tlog [--out DIR]
+    heliform-gcs keygen KEYFILE [--passphrase TEXT]   # a MAVLink 2 signing key
+
+Every command that talks MAVLink takes ``--signing-key KEYFILE``
+(docs/security.md).
 
 With no arguments ``fly`` flies configs/paper_triangle6.yaml, the paper's
 Section V, in lockstep, and leaves its logs in a new folder under runs/.
@@ -23,6 +27,8 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from companion.link import add_signing_arguments
+
     ap = argparse.ArgumentParser(prog="heliform-gcs", description="heliform ground station")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -33,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_signing_arguments(fly)
 
     def flight_args(p):
         p.add_argument("--flight", metavar="DIR", help="the run folder of the flight (default: runs/latest)")
@@ -50,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
             metavar="N=HOST:PORT",
             help="a vehicle's address (status only; repeatable)",
         )
+        add_signing_arguments(p)
 
     st = sub.add_parser("status", help="a table of every helicopter of a running flight")
     flight_args(st)
@@ -77,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="render trajectories.png and errors.png from a tlog")
     pl.add_argument("tlog")
     pl.add_argument("--out", metavar="DIR", help="where to write the figures (default: next to the tlog)")
+
+    kg = sub.add_parser("keygen", help="write a MAVLink 2 signing key (owner-only permissions)")
+    kg.add_argument("keyfile")
+    kg.add_argument(
+        "--passphrase", metavar="TEXT", help="derive the key from a passphrase as MAVProxy's 'signing key' does"
+    )
+    kg.add_argument("--force", action="store_true", help="overwrite an existing key file")
     return ap
 
 
@@ -119,9 +134,14 @@ def main(argv: list[str] | None = None) -> int:
             return _fly(args)
         if args.command == "plot":
             return _plot(args.tlog, args.out)
+        if args.command == "keygen":
+            return _keygen(args)
+        from companion.link import signing_from_args
         from groundstation.live import find_flight
 
+        signing = signing_from_args(args)
         ref = find_flight(args.flight, args.companion, args.vehicle)
+        ref.signing = signing
         if args.command == "status":
             return _status(ref, args)
         if args.command == "assign":
@@ -135,8 +155,20 @@ def main(argv: list[str] | None = None) -> int:
     return 2
 
 
+def _keygen(args) -> int:
+    from companion.link import key_fingerprint, key_from_passphrase, write_signing_key
+
+    key = key_from_passphrase(args.passphrase) if args.passphrase is not None else os.urandom(32)
+    write_signing_key(args.keyfile, key, force=args.force)
+    print(f"heliform-gcs: wrote {args.keyfile} (key id {key_fingerprint(key)}); copy it to every board, mode 600")
+    return 0
+
+
 def _fly(args) -> int:
+    from companion.link import signing_from_args
     from companion.scenario import load_scenario
+
+    signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
     from groundstation.flight import FlightError, fly, run_folder
     from groundstation.formation import formation_of
@@ -160,6 +192,8 @@ def _fly(args) -> int:
             duration=args.duration,
             seed=args.seed,
             progress=not args.no_progress,
+            signing_key=args.signing_key,
+            allow_unsigned_readonly=args.allow_unsigned_readonly,
         )
     except FlightError as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)

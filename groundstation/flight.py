@@ -22,12 +22,13 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from companion.link import Codec, mav, split_frames
+from companion.link import Codec, Signing, load_signing_key, mav, split_frames
 from companion.protocol import GCS_SYSID, ROLE_COMMAND, Role, role_to_command
 from companion.scenario import Scenario
 from groundstation.formation import Formation
@@ -63,6 +64,7 @@ class GroundLink:
 
     tlog: TlogWriter | None
     port: int = 0
+    signing: Signing | None = None
     sock: socket.socket = field(init=False)
     codec: Codec = field(init=False)
 
@@ -74,7 +76,7 @@ class GroundLink:
             self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
-        self.codec = Codec(GCS_SYSID, GCS_COMPID)
+        self.codec = Codec(GCS_SYSID, GCS_COMPID, self.signing)
 
     def send(self, msg, addr: tuple[str, int]) -> None:
         data = self.codec.encode(msg)
@@ -210,13 +212,27 @@ def fly(
     duration: float | None = None,
     seed: int | None = None,
     progress: bool = True,
+    signing_key: str | None = None,
+    allow_unsigned_readonly: bool = False,
+    peer_route: Callable[[dict[int, tuple[str, int]]], dict[int, tuple[str, int]]] | None = None,
 ) -> dict:
-    """Fly and analyse; returns the summary (also written to out_dir)."""
+    """Fly and analyse; returns the summary (also written to out_dir).
+    With ``signing_key`` (a key file) every process signs and checks.
+    ``peer_route``, given each companion's listening address, returns the
+    address its peers send to instead (a lossy relay: tests/test_lossy.py);
+    the ground station still talks to every companion directly."""
     duration = float(duration if duration is not None else scenario.duration_s)
     seed = scenario.seed if seed is None else seed
     base = free_base_port(scenario.sysids)
     tlog = TlogWriter(out_dir / "flight.tlog")
-    link = GroundLink(tlog, 14550)
+    signing = None
+    child_signing: list[str] = []
+    if signing_key is not None:
+        signing = Signing(load_signing_key(signing_key), allow_unsigned_readonly=allow_unsigned_readonly)
+        child_signing = ["--signing-key", str(Path(signing_key).resolve())]
+        if allow_unsigned_readonly:
+            child_signing.append("--allow-unsigned-readonly")
+    link = GroundLink(tlog, 14550, signing)
     py = sys.executable
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     procs: dict[str, subprocess.Popen] = {}
@@ -233,6 +249,7 @@ def fly(
         "companions": {str(s): f"{a[0]}:{a[1]}" for s, a in comp_addr.items()},
         "min_separation_m": formation.min_separation_m,
         "pid": os.getpid(),
+        "signed": signing is not None,
     }
     (out_dir / "flight.json").write_text(json.dumps(flight_info, indent=1))
     started = time.monotonic()
@@ -268,9 +285,11 @@ def fly(
             str(out_dir / "states.bin"),
             "--summary",
             str(out_dir / "sitl.json"),
+            *child_signing,
         ]
         sitl += ["--clock", "realtime"] if realtime else ["--clock", "lockstep", "--start-gate"]
         spawn("sitl", sitl)
+        peer_addr = comp_addr if peer_route is None else peer_route(dict(comp_addr))
         for s in scenario.sysids:
             args = [
                 py,
@@ -290,10 +309,11 @@ def fly(
                 str(duration),
                 "--summary",
                 str(out_dir / f"companion{s}.json"),
+                *child_signing,
             ]
             for o in scenario.sysids:
                 if o != s:
-                    args += ["--network", f"udpout:127.0.0.1:{comp_addr[o][1]}"]
+                    args += ["--network", f"udpout:{peer_addr[o][0]}:{peer_addr[o][1]}"]
             if not realtime:
                 args.append("--lockstep")
             spawn(f"companion{s}", args)

@@ -72,13 +72,16 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--summary", metavar="FILE", help="write the end-of-run counters as JSON")
     ap.add_argument("--bench", action="store_true", help="run the lockstep benchmark instead of a flight")
     ap.add_argument("--bench-json", action="store_true", help="with --bench: print JSON")
+    from companion.link import add_signing_arguments
+
+    add_signing_arguments(ap)
     return ap
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from companion.config import ConfigError
-    from companion.link import AddressError, parse_address
+    from companion.link import AddressError, parse_address, signing_from_args
 
     if args.bench:
         from sim_backend.bench import main as bench_main
@@ -103,6 +106,7 @@ def main(argv: list[str] | None = None) -> int:
             failsafe_timeout_s=args.failsafe_timeout,
             seed=args.seed,
             state_log=args.state_log,
+            signing=signing_from_args(args),
         )
         sim = Simulator(scenario, options)
     except (ConfigError, AddressError, ValueError) as exc:

@@ -32,7 +32,7 @@ from typing import BinaryIO
 import numpy as np
 
 from companion.core.params import HeliParams
-from companion.link import Address, udp_socket
+from companion.link import Address, Signing, udp_socket
 from companion.scenario import Scenario
 from sim_backend.vehicle import OFFBOARD, SimVehicle, VehicleOptions
 from sim_backend.wind import Wind
@@ -54,6 +54,7 @@ class SimOptions:
     seed: int | None = None  # overrides the scenario's
     state_log: str | None = None
     max_plant_step_s: float = 0.002
+    signing: Signing | None = None  # MAVLink 2 signing on every vehicle (docs/security.md)
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
@@ -142,7 +143,7 @@ class Simulator:
                 )
                 truth = draw_truth(scenario.params, pct, params_rng)
                 sock = udp_socket((opts.bind_host, opts.base_port + spec.sysid))
-                vopts = VehicleOptions(failsafe_timeout_s=opts.failsafe_timeout_s, **vopts_common)
+                vopts = VehicleOptions(failsafe_timeout_s=opts.failsafe_timeout_s, signing=opts.signing, **vopts_common)
                 v = SimVehicle(
                     spec.sysid,
                     truth,

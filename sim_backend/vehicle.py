@@ -26,7 +26,7 @@ import numpy as np
 
 from companion.actuators import controls_to_input, input_to_controls
 from companion.core.params import HeliParams
-from companion.link import Address, Codec, mav
+from companion.link import REJECTIONS, Address, Codec, Signing, mav
 from sim_backend.hoverhold import HoverHold
 from sim_backend.plant import Plant
 
@@ -137,6 +137,7 @@ class VehicleOptions:
     home: tuple[float, float, float] = (53.5232, -113.5263, 668.0)
     ground_down_m: float = 0.0
     wall_epoch_us: int = 0  # SYSTEM_TIME's Unix time at simulated t = 0
+    signing: Signing | None = None  # MAVLink 2 signing (docs/security.md)
 
 
 class SimVehicle:
@@ -159,7 +160,7 @@ class SimVehicle:
         self.options = options
         self.plant = Plant(truth, x0, options.ground_down_m)
         self.hoverhold = HoverHold(nominal)
-        self.codec = Codec(sysid, mav.MAV_COMP_ID_AUTOPILOT1)
+        self.codec = Codec(sysid, mav.MAV_COMP_ID_AUTOPILOT1, options.signing)
         self.sock = sock
         self.outs = list(outs)
         self._out_addrs = {a.sockaddr for a in outs}
@@ -567,7 +568,7 @@ class SimVehicle:
                 | mav.MAV_SYS_STATUS_SENSOR_GPS
                 | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
             )
-            errors = sum(self.codec.counters[k] for k in ("bad_crc", "unknown_id", "truncated", "malformed"))
+            errors = sum(self.codec.counters[k] for k in REJECTIONS)
             rx = max(self.codec.counters["rx_datagrams"], 1)
             drop = min(int(10000 * errors / rx), 10000)
             return mav.MAVLink_sys_status_message(

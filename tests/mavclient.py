@@ -10,14 +10,16 @@ from collections.abc import Callable
 import numpy as np
 
 from companion.actuators import input_to_controls
-from companion.link import Codec, mav
+from companion.link import Codec, Signing, mav
 from sim_backend.vehicle import OFFBOARD
 
 
 class MavClient:
-    def __init__(self, port: int, sysid: int = 255, compid: int = 190, target: int = 1) -> None:
+    def __init__(
+        self, port: int, sysid: int = 255, compid: int = 190, target: int = 1, signing: Signing | None = None
+    ) -> None:
         self.addr = ("127.0.0.1", port)
-        self.codec = Codec(sysid, compid)
+        self.codec = Codec(sysid, compid, signing)
         self.target = target
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
