@@ -102,9 +102,10 @@ class Section:
         v = self.raw(name, default)
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise self.error(f"must be a number, got {_kind(v)}", name)
-        v = float(v)
-        if not math.isfinite(v):
-            raise self.error(f"must be finite, got {v}", name)
+        f = finite_float(v)
+        if f is None:
+            raise self.error(f"must be finite, got {v if isinstance(v, float) else _kind(v)}", name)
+        v = f
         if minimum is not None and v < minimum:
             raise self.error(f"must be >= {minimum:g}, got {v:g}", name)
         if above is not None and v <= above:
@@ -143,9 +144,10 @@ class Section:
             raise self.error(f"must be a list of {length} numbers, got {_kind(v)}", name)
         out = []
         for i, item in enumerate(v):
-            if isinstance(item, bool) or not isinstance(item, int | float) or not math.isfinite(item):
+            f = None if isinstance(item, bool) or not isinstance(item, int | float) else finite_float(item)
+            if f is None:
                 raise self.error(f"item {i} must be a finite number, got {_kind(item)}", name)
-            out.append(float(item))
+            out.append(f)
         return tuple(out)
 
     def section(self, name: str, default: Any = ...) -> Section:
@@ -165,6 +167,16 @@ class Section:
             raise self.error(f"unknown key (known keys here: {', '.join(known)})", unknown[0])
 
 
+def finite_float(v: int | float) -> float | None:
+    """``v`` as a finite float, or None: nan, inf, or an integer too large
+    for a float (YAML reads ``1e400`` as inf but ``1000...0`` as an int)."""
+    try:
+        f = float(v)
+    except OverflowError:
+        return None
+    return f if math.isfinite(f) else None
+
+
 def _kind(v: Any) -> str:
     if v is None:
         return "nothing (null)"
@@ -172,6 +184,8 @@ def _kind(v: Any) -> str:
         return f"a boolean ({v})"
     if isinstance(v, str):
         return f"a string ({v!r})"
+    if isinstance(v, int) and finite_float(v) is None:
+        return f"an integer of {v.bit_length()} bits"
     if isinstance(v, list | tuple):
         return f"a list of {len(v)}"
     if isinstance(v, dict):

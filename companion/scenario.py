@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import CONFIG_DIR, ConfigError, Section, load_heli_params, load_yaml
+from companion.config import CONFIG_DIR, ConfigError, Section, finite_float, load_heli_params, load_yaml
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
 from companion.core.params import HeliParams
@@ -113,39 +113,59 @@ class Scenario:
         return dataclasses.replace(self, **changes)
 
 
-def _targets(s: Section, name: str, default: str) -> str | tuple[int, ...]:
+def _targets(s: Section, name: str, default: str, sysids: set[int]) -> str | tuple[int, ...]:
     v = s.raw(name, default)
     if isinstance(v, str):
         if v not in ("all", "followers", "none"):
             raise s.error(f"must be all, followers, none or a list of system ids; got {v!r}", name)
         return v
     if isinstance(v, list) and all(isinstance(i, int) and not isinstance(i, bool) for i in v):
+        # The simulator would silently leave an unknown id out.
+        for i in v:
+            if i not in sysids:
+                raise s.error(f"system id {i} is not one of the vehicles", name)
         return tuple(v)
     raise s.error("must be all, followers, none or a list of system ids", name)
 
 
-_CONTROLLER_FIELDS = {f.name: f for f in dataclasses.fields(ControllerConfig)}
+_CONTROLLER_DEFAULTS = ControllerConfig()
 
 
 def _controller(s: Section) -> ControllerConfig:
-    changes: dict[str, Any] = {}
-    for key in list(s.data):
-        if key not in _CONTROLLER_FIELDS:
-            continue
-        default = getattr(ControllerConfig(), key)
+    # Every field is read (with its default), so a typo is an unknown key
+    # that lists the real ones.
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(ControllerConfig):
+        default = getattr(_CONTROLLER_DEFAULTS, f.name)
         if isinstance(default, bool):
-            changes[key] = s.boolean(key)
+            values[f.name] = s.boolean(f.name, default)
         elif isinstance(default, int):
-            changes[key] = s.integer(key, minimum=1)
+            values[f.name] = s.integer(f.name, default, minimum=1)
         elif isinstance(default, tuple):
-            changes[key] = s.numbers(key, len(default))
+            values[f.name] = s.numbers(f.name, len(default), default)
         else:
-            changes[key] = s.number(key)
+            values[f.name] = s.number(f.name, default)
     s.done()
+    # The defaults are valid, so a value that fails on its own is the one at
+    # fault: name its key ("controller.zeta: must be ...").
+    for key in s.data:
+        try:
+            ControllerConfig(**{key: values[key]})
+        except ValueError as exc:
+            message = str(exc)
+            raise s.error(message.removeprefix(f"{key} "), key) from None
     try:
-        return ControllerConfig(**changes)
+        return ControllerConfig(**values)
     except ValueError as exc:
         raise s.error(str(exc)) from None
+
+
+def _referenced_file(s: Section, name: str, path: Path) -> Path:
+    """``path`` if it exists; else an error at the key that names it (the
+    file's own errors name that file)."""
+    if not path.exists():
+        raise s.error(f"{path}: no such file", name)
+    return path
 
 
 def parse_scenario(data: Any, file: str | Path) -> Scenario:
@@ -155,7 +175,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
     name = top.string("name")
     params_name = top.string("helicopter", "ikarus_eco.yaml")
     params_path = (file.parent / params_name) if not Path(params_name).is_absolute() else Path(params_name)
-    params = load_heli_params(params_path)
+    params = load_heli_params(_referenced_file(top, "helicopter", params_path))
     seed = top.integer("seed", 1, minimum=0)
     duration = top.number("duration_s", above=0.0)
     rate = top.number("control_rate_hz", 100.0, above=0.0, maximum=1000.0)
@@ -197,13 +217,13 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         raise ps.error("must be a list of [north, east, down] points", "waypoints_m")
     points = []
     for j, w in enumerate(wps):
-        if (
-            not isinstance(w, list)
-            or len(w) != 3
-            or not all(isinstance(c, int | float) and not isinstance(c, bool) and math.isfinite(c) for c in w)
-        ):
-            raise ps.error(f"point {j} must be [north, east, down] in m", "waypoints_m")
-        points.append(tuple(float(c) for c in w))
+        if not isinstance(w, list) or len(w) != 3:
+            got = f"a list of {len(w)}" if isinstance(w, list) else repr(w)
+            raise ps.error(f"point {j} must be [north, east, down] in m, got {got}", "waypoints_m")
+        coords = [None if isinstance(c, bool) or not isinstance(c, int | float) else finite_float(c) for c in w]
+        if None in coords:
+            raise ps.error(f"point {j} must be [north, east, down] in m, finite numbers; got {w!r}", "waypoints_m")
+        points.append(tuple(coords))
     yaw = ps.raw("yaw_deg", "along")
     if yaw != "along" and (isinstance(yaw, bool) or not isinstance(yaw, int | float)):
         raise ps.error("must be 'along' or a heading in degrees", "yaw_deg")
@@ -233,7 +253,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
             end_s,
             g.numbers("force_n", 3),
             g.number("ramp_s", 1.0, minimum=0.0),
-            _targets(g, "targets", "followers"),
+            _targets(g, "targets", "followers", seen),
         )
         g.done()
     turb = TurbulenceSpec()
@@ -242,7 +262,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         turb = TurbulenceSpec(
             tb.number("std_n", minimum=0.0),
             tb.number("time_constant_s", 2.0, above=0.0),
-            _targets(tb, "targets", "all"),
+            _targets(tb, "targets", "all", seen),
         )
         tb.done()
     wind.done()
@@ -251,6 +271,11 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
     formation = top.raw("formation", None)
     if formation is not None and not isinstance(formation, str | dict):
         raise top.error("must be a formation file name or a formation mapping", "formation")
+    if isinstance(formation, str):
+        # Found as groundstation.formation.load_formation finds it; its
+        # contents are validated there, against the vehicles.
+        fp = Path(formation)
+        _referenced_file(top, "formation", fp if fp.is_absolute() or fp.exists() else file.parent / fp)
     top.done()
     return Scenario(
         name=name,
