@@ -376,8 +376,12 @@ class Codec:
         return out
 
     def _decode_stream(self, datagram: bytes) -> list[Any]:
+        """A datagram that is not a whole number of frames: its valid frames,
+        and at least one rejection counted for the rest (pymavlink's parser
+        skips some garbage, such as bytes before a start marker, silently)."""
         out = []
         parser = self._rx
+        rejected = sum(self.counters[k] for k in REJECTIONS)
         try:
             msgs = parser.parse_buffer(datagram) or []
         except Exception:
@@ -403,6 +407,8 @@ class Codec:
             parser.buf_index = 0
             parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
             parser.have_prefix_error = False
+        if sum(self.counters[k] for k in REJECTIONS) == rejected:
+            self.counters["malformed"] += 1
         return out
 
     def _admit(self, m: Any, frame: bytes) -> bool:

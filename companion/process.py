@@ -57,6 +57,7 @@ from companion.protocol import (
 from companion.scenario import Scenario
 
 HOVER_HOLD, OFFBOARD = 1, 2  # the vehicle's custom modes (docs/sitl.md)
+GCS_TIMEOUT_S = 5.0  # MAVProxy and QGC send heartbeats at 1 Hz
 
 
 @dataclass
@@ -78,8 +79,25 @@ class CompanionOptions:
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
 
 
-def odometry_to_state(m) -> np.ndarray:
-    """ODOMETRY (NED pose, body twist) -> the 12-state."""
+# A peer's state beyond these is not a helicopter's (a corrupt or hostile
+# frame): rejected, counted, never flown against.
+MAX_POSITION_M = 1e5
+MAX_SPEED_MPS = 200.0
+MAX_RATE_RPS = 100.0
+
+
+def odometry_to_state(m) -> np.ndarray | None:
+    """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
+    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
+    values = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, *m.q)
+    if not all(math.isfinite(v) for v in values):
+        return None
+    if max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M or max(abs(m.vx), abs(m.vy), abs(m.vz)) > MAX_SPEED_MPS:
+        return None
+    if max(abs(m.rollspeed), abs(m.pitchspeed), abs(m.yawspeed)) > MAX_RATE_RPS:
+        return None
+    if abs(sum(c * c for c in m.q) - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
+        return None
     x = np.zeros(NX)
     x[0:3] = (m.x, m.y, m.z)
     w, a, b, c = m.q
@@ -194,7 +212,8 @@ class Companion:
         self.last_stats = None
         self.last_error = np.full(4, math.nan)
         self.last_update_t: float | None = None
-        self.gcs_addrs: set[tuple[str, int]] = set()
+        # Ground stations heard (heartbeat, role command), until silent for GCS_TIMEOUT_S.
+        self.gcs_addrs: dict[tuple[str, int], float] = {}
         self._gcs_network: set[tuple[str, int]] = set()  # --network entries that turned out to be ground stations
         self.peer_addr: dict[int, tuple[str, int]] = {}  # companions heard on the network, by system id
         self.subscribers: dict[tuple[str, int], float] = {}  # who asked for our state stream, until when
@@ -219,12 +238,9 @@ class Companion:
             self.pending_role = None
             return
         new_leaders = self.role is None or role.leaders != self.role.leaders
-        if (
-            self.role is not None
-            and new_leaders
-            and role.transition_s > 0
-            and not all(s in self.leaders for s in role.leaders)
-        ):
+        if new_leaders and role.transition_s > 0 and not all(s in self.leaders for s in role.leaders):
+            # Also a first role with a transition (a restarted companion sent
+            # back to its slot): the move starts from where it is, measured.
             self.pending_role = role
             self._next_subscribe = 0.0
             return
@@ -256,6 +272,12 @@ class Companion:
                 self.controller.set_target(target)
         self.role = role
         self.counters["roles_taken"] += 1
+        if self.x is not None and self.last_update_t is None:
+            # The first role came after the first state: solve that state now.
+            # While the clock stands still (a lockstep start gate) no new
+            # state comes, and the vehicle will not go OFFBOARD before it
+            # has a command: without this the start waited for its timeout.
+            self._retry_t = self.t
         self.want_mode = OFFBOARD
 
     def _measure(self, role: Role) -> np.ndarray | None:
@@ -337,10 +359,10 @@ class Companion:
     def _subscribe(self, now: float) -> None:
         """Ask each leader (and neighbour, for collision avoidance) for its
         state stream; renewed every second, it lapses 5 s after the last ask."""
-        if self.role is None or now < self._next_subscribe:
+        if (self.role is None and self.pending_role is None) or now < self._next_subscribe:
             return
         self._next_subscribe = now + 1.0
-        wanted = set(self.role.leaders)
+        wanted = set(self.role.leaders) if self.role is not None else set()
         if self.pending_role is not None:
             wanted |= set(self.pending_role.leaders)
         if self.config.collision_weight > 0:
@@ -402,13 +424,16 @@ class Companion:
                     self.counters["rx_errors"] += 1
                     break
                 if key.data == "vehicle":
-                    new_state |= self._from_vehicle(data)
+                    new_state |= self._from_vehicle(data, addr)
                 else:
                     self._from_network(data, addr)
         return new_state
 
-    def _from_vehicle(self, data: bytes) -> bool:
+    def _from_vehicle(self, data: bytes, addr: tuple[str, int]) -> bool:
         new = False
+        if addr != self.o.vehicle.sockaddr:  # the vehicle socket hears its vehicle only
+            self.counters["rejected_not_vehicle"] += 1
+            return False
         for m in self.codec.decode(data):
             if m.get_srcSystem() != self.o.sysid:
                 continue
@@ -424,7 +449,7 @@ class Companion:
                 slot[0 if kind == "LOCAL_POSITION_NED" else 1] = m
                 if slot[0] is not None and slot[1] is not None:
                     lpn, att = slot
-                    self.x = np.array(
+                    x = np.array(
                         [
                             lpn.x,
                             lpn.y,
@@ -441,6 +466,11 @@ class Companion:
                         ],
                         dtype=float,
                     )
+                    if not np.all(np.isfinite(x)):
+                        self.counters["rejected_state"] += 1
+                        del self.pending[ms]
+                        continue
+                    self.x = x
                     self.t = ms / 1000.0
                     self.last_ms = ms
                     self.state_wall = time.monotonic()
@@ -458,19 +488,26 @@ class Companion:
         for m in self.codec.decode(data):
             src = m.get_srcSystem()
             kind = m.get_type()
+            if kind == "ODOMETRY":
+                if src == self.o.sysid:
+                    continue
+                x = odometry_to_state(m)
+                if x is None:
+                    self.counters["rejected_peer_state"] += 1
+                    continue
+                prev = self.leaders.get(src)
+                if prev is None or m.time_usec > prev.t_us:
+                    self.leaders[src] = LeaderData(int(m.time_usec), x, time.monotonic())
+                self.known.add(src)
+            # A peer's address is learnt from a frame that was used, not from any valid one.
             if m.get_srcComponent() == COMPANION_COMPID and src != self.o.sysid and src not in self.peer_addr:
                 self.peer_addr[src] = addr
                 self._next_subscribe = 0.0
             if kind == "ODOMETRY":
-                if src == self.o.sysid:
-                    continue
-                prev = self.leaders.get(src)
-                if prev is None or m.time_usec > prev.t_us:
-                    self.leaders[src] = LeaderData(int(m.time_usec), odometry_to_state(m), time.monotonic())
-                self.known.add(src)
-            elif kind == "COMMAND_LONG":
+                continue
+            if kind == "COMMAND_LONG":
                 if m.command == ROLE_COMMAND:
-                    self.gcs_addrs.add(addr)
+                    self.gcs_addrs[addr] = time.monotonic()
                     self._gcs_network.add(addr)
                     self._handle_role(m, addr)
                 elif m.target_system == self.o.sysid and m.target_component == COMPANION_COMPID:
@@ -479,7 +516,7 @@ class Companion:
                     else:
                         self._send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, m.get_srcComponent()), addr)
             elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
-                self.gcs_addrs.add(addr)
+                self.gcs_addrs[addr] = time.monotonic()
                 self._gcs_network.add(addr)
 
     # ------------------------------------------------------------ control
@@ -553,7 +590,12 @@ class Companion:
         inputs = self._leader_inputs(ocp.n_steps, ocp.dtau)
         stamp_ms = round(self.t * 1000)
         if inputs is None:
-            self._hold(HOLD_LEADER_LOST)
+            if self.state != WAITING or all(s in self.leaders for s in self.role.leaders):
+                # Lost: data that came and then went stale. Before every leader
+                # has been heard once (the subscription still crossing a slow or
+                # lossy link) nothing was lost, and the takeover waits for them
+                # (_housekeeping): the vehicle is still in its own hover-hold.
+                self._hold(HOLD_LEADER_LOST)
             self._command(self._u_trim, stamp_ms)
             self._retry_t = self.t  # solve this step again if its leader data still comes
             return
@@ -566,6 +608,16 @@ class Companion:
                 self._command(self._u_trim, stamp_ms)
                 return
         dt = self.period if self.last_update_t is None else max(self.t - self.last_update_t, 1e-4)
+        # After lost states or a stalled process the step since the last update
+        # is longer; the continuation U += dt dU contracts F by (1 - zeta dt)
+        # (Eq. (28) discretized), which overshoots beyond zeta dt = 1 and
+        # diverges beyond 2: a 0.2 s gap in a transient took |F| past 1e5.
+        # One step of 1/zeta removes the whole residual, so none needs more
+        # (nor more than the control period, where that is the longer). The
+        # disturbance observer, which takes the same dt, then reads one longer
+        # interval's velocity change as a larger acceleration, of which it
+        # takes dt / its time constant (5 %) into its estimate: small, clamped.
+        dt = min(dt, max(self.period, 1.0 / self.config.zeta))
         obstacles = self._obstacles(ocp.n_steps, ocp.dtau)
         u, stats = self.controller.update(self.t, self.x, nodes, dt, leader_rates=rates, obstacles=obstacles)
         self.last_update_t = self.t
@@ -609,7 +661,7 @@ class Companion:
             self.want_mode = HOVER_HOLD
             self.last_request = -math.inf
             self.counters["holds"] += 1
-            self._text(mav.MAV_SEVERITY_WARNING, f"hold: {STATE_NAMES[why]}")
+            self._text(mav.MAV_SEVERITY_WARNING, STATE_NAMES[why])
 
     def _rejoin(self) -> None:
         self.controller.reset()
@@ -638,6 +690,9 @@ class Companion:
             self.state = FLYING if self.role is not None else WAITING
             self._text(mav.MAV_SEVERITY_INFO, "vehicle link back")
         self._subscribe(now)
+        for a in [a for a, heard in self.gcs_addrs.items() if now - heard > GCS_TIMEOUT_S]:
+            # A ground station that went away (every 'heliform-gcs status' is a new port).
+            del self.gcs_addrs[a]
         if self.pending_role is not None and all(s in self.leaders for s in self.pending_role.leaders):
             self.set_role(self.pending_role)
         # Takeover and mode changes, retried until the vehicle confirms; not

@@ -54,7 +54,15 @@ REASONS = {
     8: "transition time must be >= 0",
     9: "track follows the path: leader must be 0",
     10: "no path in the configuration",
+    11: "value out of range",
 }
+
+# A role beyond these is no formation anyone flies (a corrupt or hostile
+# command): refused with reason 11. Distances and offsets in m, angles in rad
+# (wrapped by the controller, so a few turns is already absurd), time in s.
+MAX_ROLE_DISTANCE_M = 1000.0
+MAX_ROLE_ANGLE_RAD = 4 * math.pi
+MAX_TRANSITION_S = 3600.0
 REASON_CODES = {v: k for k, v in REASONS.items()}
 
 # Companion states (NAMED_VALUE_INT "cstate").
@@ -118,6 +126,8 @@ def validate_role(role: Role, own_sysid: int, known: set[int] | None = None) -> 
         raise RoleError("non-finite value")
     if role.transition_s < 0:
         raise RoleError("transition time must be >= 0")
+    if role.transition_s > MAX_TRANSITION_S or not _plausible(role):
+        raise RoleError("value out of range")
     if role.scheme == TRACK:
         if role.leaders:
             raise RoleError("track follows the path: leader must be 0")
@@ -135,6 +145,14 @@ def validate_role(role: Role, own_sysid: int, known: set[int] | None = None) -> 
     if role.scheme == L_L and (role.desired[0] <= 0 or role.desired[1] <= 0):
         raise RoleError("geometry no triangle can have")
     return role
+
+
+def _plausible(role: Role) -> bool:
+    """Each desired value within its kind's bound (see MAX_ROLE_*)."""
+    # track: x, y, z offsets and yaw; l-alpha: l, alpha, z, yaw; l-l: l1, l2, beta, yaw.
+    kinds = {TRACK: "dddA", L_ALPHA: "dAdA", L_L: "ddAA"}[role.scheme]
+    bound = {"d": MAX_ROLE_DISTANCE_M, "A": MAX_ROLE_ANGLE_RAD}
+    return all(abs(v) <= bound[k] for v, k in zip(role.desired, kinds, strict=True))
 
 
 def role_to_command(role: Role, target_sysid: int) -> object:

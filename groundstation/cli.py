@@ -120,6 +120,14 @@ def _role_from_args(args, parser):
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # Ctrl-C before the process's own handlers are in place
+        print("heliform-gcs: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     if not argv:
@@ -203,6 +211,8 @@ def _fly(args) -> int:
     if summary["interrupted"]:
         print("heliform-gcs: interrupted; every process stopped, logs kept", file=sys.stderr)
         return 130
+    if any(e["what"].startswith("the simulator exited") for e in summary["events"]):
+        return 1
     return status
 
 

@@ -14,6 +14,7 @@ flight; ``heliform-gcs status / assign / reconfigure`` read it.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -29,12 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from companion.link import Codec, Signing, load_signing_key, mav, split_frames
-from companion.protocol import GCS_SYSID, ROLE_COMMAND, Role, role_to_command
+from companion.protocol import COMPANION_COMPID, GCS_SYSID, ROLE_COMMAND, Role, role_to_command
 from companion.scenario import Scenario
 from groundstation.formation import Formation
 
 GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190
 COMPANION_PORT_OFFSET = 140  # companion N listens on base + 140 + N
+REJOIN_S = 10.0  # a restarted companion's way back to its slot
 RUNS = Path("runs")
 
 
@@ -49,8 +51,7 @@ class TlogWriter:
     def write(self, data: bytes, when: float | None = None) -> None:
         stamp = int((time.time() if when is None else when) * 1e6).to_bytes(8, "big")
         frames = split_frames(data)
-        if frames is None:
-            self._f.write(stamp + data)
+        if frames is None:  # not whole frames: keep the log readable, drop it
             return
         self._f.write(b"".join(stamp + data[a:b] for a, b in frames))
 
@@ -65,15 +66,18 @@ class GroundLink:
     tlog: TlogWriter | None
     port: int = 0
     signing: Signing | None = None
+    # 127.0.0.1 for a flight on this machine; "0.0.0.0" to reach other hosts
+    # (a socket bound to loopback cannot send off the machine).
+    bind_host: str = "127.0.0.1"
     sock: socket.socket = field(init=False)
     codec: Codec = field(init=False)
 
     def __post_init__(self) -> None:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
-            self.sock.bind(("127.0.0.1", self.port))
+            self.sock.bind((self.bind_host, self.port))
         except OSError:
-            self.sock.bind(("127.0.0.1", 0))
+            self.sock.bind((self.bind_host, 0))
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
         self.codec = Codec(GCS_SYSID, GCS_COMPID, self.signing)
@@ -100,9 +104,12 @@ class GroundLink:
                     data, _ = self.sock.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
                     break
-                if self.tlog is not None:
-                    self.tlog.write(data)
-                out.extend(self.codec.decode(data))
+                msgs = self.codec.decode(data)
+                if self.tlog is not None and msgs:
+                    # The frames that decoded, not the datagram: garbage in
+                    # the log would end every reader at the first bad record.
+                    self.tlog.write(b"".join(bytes(m.get_msgbuf()) for m in msgs))
+                out.extend(msgs)
             if time.monotonic() >= end:
                 return out
 
@@ -116,19 +123,28 @@ def assign_roles(
     addrs: dict[int, tuple[str, int]],
     timeout: float = 15.0,
     retry_s: float = 0.5,
+    stop: Callable[[], bool] = lambda: False,
 ) -> dict[int, tuple[int, int]]:
-    """Send every role until acknowledged; returns sysid -> (result, reason)."""
+    """Send every role until acknowledged (or ``stop()``); returns sysid ->
+    (result, reason), result -1 for no answer."""
     pending = dict(roles)
     results: dict[int, tuple[int, int]] = {}
     end = time.monotonic() + timeout
     last = -math.inf
-    while pending and time.monotonic() < end:
+    while pending and time.monotonic() < end and not stop():
         if time.monotonic() - last >= retry_s:
             last = time.monotonic()
             for s, r in pending.items():
                 link.send(role_to_command(r, s), addrs[s])
         for m in link.drain(0.1):
-            if m.get_type() == "COMMAND_ACK" and m.command == ROLE_COMMAND and m.get_srcSystem() in pending:
+            # Only the companion's answer: a router (MAVProxy) forwards the
+            # command to every component of the system, and others may answer.
+            if (
+                m.get_type() == "COMMAND_ACK"
+                and m.command == ROLE_COMMAND
+                and m.get_srcSystem() in pending
+                and m.get_srcComponent() == COMPANION_COMPID
+            ):
                 results[m.get_srcSystem()] = (m.result, m.result_param2)
                 del pending[m.get_srcSystem()]
     for s in pending:
@@ -260,6 +276,7 @@ def fly(
         procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
     interrupted = False
+    events: list[dict] = []
 
     def _interrupt(signum, frame):
         nonlocal interrupted
@@ -318,9 +335,9 @@ def fly(
                 args.append("--lockstep")
             spawn(f"companion{s}", args)
         # Roles: every companion must acknowledge before the flight can start.
-        results = assign_roles(link, formation.roles, comp_addr, timeout=60.0)
+        results = assign_roles(link, formation.roles, comp_addr, timeout=60.0, stop=lambda: interrupted)
         refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
-        if refused:
+        if refused and not interrupted:
             raise FlightError(
                 "roles not accepted: "
                 + ", ".join(
@@ -329,6 +346,8 @@ def fly(
             )
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
+        watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
+        watch.tty = bar is not None and bar.tty
         while procs["sitl"].poll() is None and not interrupted:
             for m in link.drain(0.2):
                 kind = m.get_type()
@@ -336,18 +355,28 @@ def fly(
                     t_sim = max(t_sim, m.time_boot_ms / 1000.0)
                 elif kind == "NAMED_VALUE_FLOAT" and m.name == "ferr_m" and m.get_srcSystem() != formation.leader:
                     errs[m.get_srcSystem()] = m.value
-            dead = [n for n, p in procs.items() if n != "sitl" and p.poll() not in (None, 0)]
-            if dead:
-                raise FlightError(f"{', '.join(dead)} exited early; see {out_dir}/{dead[0]}.log")
+                elif kind == "NAMED_VALUE_INT" and m.get_srcComponent() == COMPANION_COMPID:
+                    watch.status(m, t_sim)
+                elif kind == "STATUSTEXT":
+                    watch.text(m, t_sim)
+            # A companion that dies does not end the flight: its vehicle falls
+            # back to its own hover-hold, its followers hold, and a restarted
+            # one gets its role again (GroupWatch).
+            watch.check(procs, t_sim)
             if bar is not None:
                 finite = [v for v in errs.values() if math.isfinite(v)]
                 bar.show(t_sim, max(finite) if finite else math.nan)
-        # Let the companions finish their last step and write their summaries.
+        code = procs["sitl"].poll()
+        if code not in (None, 0) and not interrupted:
+            watch.event(t_sim, f"the simulator exited with code {code}; see {out_dir}/sitl.log")
+        # Let the companions finish their last step and write their summaries,
+        # still listening (after a simulator's death they report the lost link).
         deadline = time.monotonic() + 10
-        for name, p in procs.items():
-            if name != "sitl" and not interrupted:
-                with contextlib.suppress(subprocess.TimeoutExpired):
-                    p.wait(timeout=max(deadline - time.monotonic(), 0.1))
+        companions = [p for name, p in procs.items() if name != "sitl"]
+        while not interrupted and time.monotonic() < deadline and any(p.poll() is None for p in companions):
+            for m in link.drain(0.2):
+                if m.get_type() == "STATUSTEXT":
+                    watch.text(m, t_sim)
         link.drain(0.1)
         if bar is not None:
             bar.show(t_sim, max([v for v in errs.values() if math.isfinite(v)], default=math.nan), final=True)
@@ -363,8 +392,79 @@ def fly(
     from groundstation.analysis import summarize
 
     summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted)
+    summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
+    summary["events"] = events  # companions that died, went silent, came back; the simulator's end
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+class GroupWatch:
+    """What the ground station notices of the group while it flies: a
+    companion process that exits, a companion whose status stops (one on
+    another host), one that comes back -- and a restarted companion, which
+    reports no role, gets its role from the formation again."""
+
+    SILENT_S = 1.0  # status comes at 5 Hz
+
+    def __init__(self, roles: dict[int, Role], addrs: dict[int, tuple[str, int]], link: GroundLink, events, out_dir):
+        self.roles, self.addrs, self.link, self.events, self.out_dir = roles, addrs, link, events, out_dir
+        self.heard: dict[int, float] = {}
+        self.silent: set[int] = set()
+        self.exited: set[str] = set()
+        self.resend_at: dict[int, float] = {}
+        self.resending: set[int] = set()
+        self.tty = False
+
+    def event(self, t_sim: float, text: str, sysid: int | None = None) -> None:
+        self.events.append({"t_s": round(t_sim, 2), "wall": time.time(), "sysid": sysid, "what": text})
+        self.say(f"t = {t_sim:.1f} s: {text}")
+
+    def say(self, text: str) -> None:
+        # On a terminal the progress bar holds the line: start a new one.
+        print(("\n" if self.tty else "") + f"heliform-gcs: {text}", file=sys.stderr, flush=True)
+
+    def text(self, m, t_sim: float) -> None:
+        """Warnings and errors of the group, as they come (holds, failsafes, a lost link)."""
+        if m.severity <= mav.MAV_SEVERITY_WARNING:
+            who = "vehicle" if m.get_srcComponent() != COMPANION_COMPID else "companion"
+            self.say(f"t = {t_sim:.1f} s: {who} {m.get_srcSystem()}: {m.text}")
+
+    def status(self, m, t_sim: float) -> None:
+        s, now = m.get_srcSystem(), time.monotonic()
+        self.heard[s] = now
+        if s in self.silent:
+            self.silent.discard(s)
+            self.event(t_sim, f"companion {s} is back", s)
+        if m.name != "role" or s not in self.roles:
+            return
+        if m.value >= 0:
+            self.resending.discard(s)
+        elif now >= self.resend_at.get(s, 0.0):
+            if s not in self.resending:
+                self.resending.add(s)
+                self.event(t_sim, f"companion {s} has no role (restarted?): sending its role again", s)
+            self.resend_at[s] = now + 1.0
+            # From where it hovers to its slot smoothly: the formation has
+            # flown on, and a jump would pull its followers along in a surge.
+            role = dataclasses.replace(self.roles[s], transition_s=max(self.roles[s].transition_s, REJOIN_S))
+            self.link.send(role_to_command(role, s), self.addrs[s])
+
+    def check(self, procs: dict[str, subprocess.Popen], t_sim: float) -> None:
+        now = time.monotonic()
+        for name, p in procs.items():
+            code = p.poll()
+            if name != "sitl" and code not in (None, 0) and name not in self.exited:
+                self.exited.add(name)
+                how = f"signal {-code}" if code < 0 else f"code {code}"
+                self.event(
+                    t_sim,
+                    f"{name} exited ({how}); its vehicle falls back to hover-hold; see {self.out_dir}/{name}.log",
+                    int(name.removeprefix("companion")) if name.startswith("companion") else None,
+                )
+        for s, heard in self.heard.items():
+            if now - heard > self.SILENT_S and s not in self.silent:
+                self.silent.add(s)
+                self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s)
 
 
 class FlightError(RuntimeError):

@@ -9,6 +9,7 @@ to go on: the companions fly without a ground station.
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
 import time
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config import ConfigError
-from companion.link import AddressError, mav, parse_address
+from companion.link import AddressError, Signing, mav, parse_address
 from companion.protocol import REASONS, STATE_NAMES, Role
 from groundstation.flight import GroundLink, assign_roles
 from groundstation.formation import Formation, load_formation, plan_transition
@@ -31,6 +32,7 @@ class FlightRef:
     vehicles: dict[int, tuple[str, int]] = field(default_factory=dict)
     info: dict = field(default_factory=dict)
     path: Path | None = None
+    signing: Signing | None = None  # --signing-key: sign what is sent, accept only signed
 
 
 def find_flight(flight: str | None, companions: list[str], vehicles: list[str]) -> FlightRef:
@@ -65,10 +67,20 @@ def _pairs(items: list[str], flag: str) -> dict[int, tuple[str, int]]:
     return out
 
 
+def _ground_link(ref: FlightRef) -> GroundLink:
+    """The live commands' socket, on an ephemeral port (companions and
+    vehicles answer whoever sent): on loopback for a flight on this machine,
+    on every interface when a helicopter is elsewhere (the route then picks
+    the source address)."""
+    hosts = [h for h, _ in list(ref.companions.values()) + list(ref.vehicles.values())]
+    local = all(ipaddress.ip_address(h).is_loopback for h in hosts)
+    return GroundLink(None, 0, ref.signing, bind_host="127.0.0.1" if local else "0.0.0.0")
+
+
 def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
     """One look at every helicopter: its vehicle's heartbeat and its
     companion's status values."""
-    link = GroundLink(None, 0)
+    link = _ground_link(ref)
     try:
         hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
         for addr in list(ref.companions.values()) + list(ref.vehicles.values()):
@@ -129,7 +141,7 @@ def send_roles(ref: FlightRef, roles: dict[int, Role], timeout: float = 5.0) -> 
     missing = [s for s in roles if s not in ref.companions]
     if missing:
         raise AddressError(f"no companion address for helicopter(s) {missing}")
-    link = GroundLink(None, 0)
+    link = _ground_link(ref)
     try:
         res = assign_roles(link, roles, ref.companions, timeout=timeout)
     finally:

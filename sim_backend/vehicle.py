@@ -131,6 +131,13 @@ class Streams:
         return out
 
 
+# Actuator commands beyond these are refused, not saturated: a normalized
+# control of more than ten times full scale, or stamped for a time far ahead
+# of the vehicle's clock, is a corrupt or hostile frame, not a controller's.
+ABSURD_CONTROL = 10.0
+MAX_STAMP_AHEAD_S = 1.0
+
+
 @dataclass
 class VehicleOptions:
     failsafe_timeout_s: float = 0.3
@@ -294,6 +301,12 @@ class SimVehicle:
         if not all(math.isfinite(c) for c in controls[:4]):
             self.counters["rejected_nonfinite"] += 1
             return
+        if any(abs(c) > ABSURD_CONTROL for c in controls[:4]):
+            self.counters["rejected_absurd"] += 1  # no controller means ten times full scale
+            return
+        if msg.time_usec > (self.t + MAX_STAMP_AHEAD_S) * 1e6:
+            self.counters["rejected_stamp"] += 1  # would satisfy the lockstep wait for steps to come
+            return
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1
@@ -307,7 +320,9 @@ class SimVehicle:
             self.text(mav.MAV_SEVERITY_NOTICE, "actuator commands back: offboard")
 
     def _command(self, msg, addr: tuple[str, int]) -> None:
-        if msg.target_system != self.sysid:
+        # The autopilot's commands only: a router forwards a command for the
+        # companion (component 191) to every component of the system.
+        if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
             self.counters["wrong_target"] += 1
             return
         cmd = msg.command
