@@ -192,7 +192,7 @@ def targets_of(out: Path, deadline: float) -> dict[str, tuple[str, int]]:
     raise TimeoutError("the flight's ports did not appear")
 
 
-def fuzz(targets: dict, corpus: list[bytes], stop: threading.Event, sent: Counter, rate_hz: float = 1500) -> None:
+def fuzz(targets: dict, corpus: list[bytes], stop: threading.Event, sent: Counter, rate_hz: float = 4000) -> None:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setblocking(False)
     names = sorted(targets)
