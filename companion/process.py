@@ -32,7 +32,7 @@ import numpy as np
 from companion.actuators import input_to_controls
 from companion.core.design import make_controller
 from companion.core.dynamics import rotation
-from companion.core.formation import L_L, TRACK, error_into, formation_output
+from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -84,6 +84,16 @@ class CompanionOptions:
 MAX_POSITION_M = 1e5
 MAX_SPEED_MPS = 200.0
 MAX_RATE_RPS = 100.0
+
+
+def _float32(v: float) -> float:
+    """A value a float32 field can carry: beyond its range, +-inf (a
+    diverging residual of 1e76 made pack() raise and the companion exit)."""
+    v = float(v)
+    return math.copysign(math.inf, v) if math.isfinite(v) and abs(v) > FLOAT32_MAX else v
+
+
+FLOAT32_MAX = 3.4028234663852886e38
 
 
 def odometry_to_state(m) -> np.ndarray | None:
@@ -223,8 +233,29 @@ class Companion:
         self._next_heartbeat = 0.0
         self._next_status = 0.0
         self._u_trim = self.params.hover_input.copy()
+        self.warmup_s = self._warm_up()
         if options.initial_role is not None:
             self.set_role(validate_role(options.initial_role, options.sysid, self.known))
+
+    def _warm_up(self) -> float:
+        """One update of each scheme on a throwaway controller, so that the
+        first real update does not pay numba's cache load (0.1-0.4 s, which
+        left the group without this helicopter's state and its followers
+        holding at the start). Returns the seconds it took."""
+        t0 = time.perf_counter()
+        x = np.zeros(NX)
+        x[2] = -10.0
+        for scheme, desired, n_leaders in (
+            (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
+            (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
+            (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
+        ):
+            ctrl = make_controller(self.params, self.config, scheme, np.array(desired), 4.0)
+            ocp = ctrl.ocp
+            nodes = np.repeat(x[None, None, :], ocp.n_steps + 1, axis=1).repeat(n_leaders, axis=0)
+            nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
+            ctrl.update(0.0, x, nodes, self.period)
+        return time.perf_counter() - t0
 
     # ------------------------------------------------------------ roles
 
@@ -777,7 +808,7 @@ class Companion:
             "misses": self.loop.deadline_misses,
         }
         frames = [
-            self.codec.encode(mav.MAVLink_named_value_float_message(ms, k.encode(), float(v)))
+            self.codec.encode(mav.MAVLink_named_value_float_message(ms, k.encode(), _float32(v)))
             for k, v in floats.items()
         ]
         frames += [
@@ -819,6 +850,7 @@ class Companion:
             "sysid": self.o.sysid,
             "t": self.t,
             "cpu_s": time.process_time(),
+            "warmup_s": self.warmup_s,
             "state": STATE_NAMES[self.state],
             "role": None
             if self.role is None

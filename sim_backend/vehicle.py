@@ -307,6 +307,9 @@ class SimVehicle:
         if msg.time_usec > (self.t + MAX_STAMP_AHEAD_S) * 1e6:
             self.counters["rejected_stamp"] += 1  # would satisfy the lockstep wait for steps to come
             return
+        if msg.time_usec < self.command_stamp_us:
+            self.counters["stale_commands"] += 1  # reordered or duplicated on the way: the newer one stays
+            return
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1

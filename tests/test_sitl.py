@@ -320,3 +320,23 @@ def test_mavproxy_sees_the_paper_six(tmp_path):
         sitl.terminate()
         sitl.wait(timeout=10)
     assert seen == {"1", "2", "3", "4", "5", "6"}, "".join(lines)
+
+
+def test_an_older_command_does_not_replace_a_newer_one(params):
+    """A relay or a radio may reorder datagrams: the command stamped later
+    stays, the late-arriving older one is counted and dropped."""
+    with running(quiet_scenario(), start_gate=True) as (sim, _):
+        c = MavClient(sim.options.base_port + 1)
+        c.take_over(params.hover_input, params)
+        rows = c.fly(lambda t, m: params.hover_input, params, 0.1)
+        t_ms = int(round(rows[-1][0] * 1000))
+        newer = params.hover_input * np.array([1.0, 1.0, 1.02, 1.0])
+        c.actuate(newer, t_ms, params)
+        c.actuate(params.hover_input, t_ms - 10, params)  # older, arriving second
+        time.sleep(0.3)
+        v = sim.vehicles[0]
+        applied = v.command.copy()
+        c.close()
+    assert v.counters["stale_commands"] == 1
+    # float32 on the wire: the newer command to 1e-6 relative.
+    np.testing.assert_allclose(applied, newer, rtol=1e-6)
