@@ -329,7 +329,7 @@ def test_an_older_command_does_not_replace_a_newer_one(params):
         c = MavClient(sim.options.base_port + 1)
         c.take_over(params.hover_input, params)
         rows = c.fly(lambda t, m: params.hover_input, params, 0.1)
-        t_ms = int(round(rows[-1][0] * 1000))
+        t_ms = round(rows[-1][0] * 1000)
         newer = params.hover_input * np.array([1.0, 1.0, 1.02, 1.0])
         c.actuate(newer, t_ms, params)
         c.actuate(params.hover_input, t_ms - 10, params)  # older, arriving second
