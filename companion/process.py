@@ -96,6 +96,27 @@ def _float32(v: float) -> float:
 FLOAT32_MAX = 3.4028234663852886e38
 
 
+def warm_up(params, config, period: float) -> float:
+    """One update of each scheme on a throwaway controller, so that the
+    first real update does not pay numba's cache load (0.1-0.4 s, which
+    left the group without this helicopter's state and its followers
+    holding at the start) or, on a cold cache, the compilation. Returns
+    the seconds it took."""
+    t0 = time.perf_counter()
+    x = np.zeros(NX)
+    x[2] = -10.0
+    for scheme, desired, n_leaders in (
+        (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
+        (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
+        (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
+    ):
+        ctrl = make_controller(params, config, scheme, np.array(desired), 4.0)
+        nodes = np.repeat(x[None, None, :], ctrl.ocp.n_steps + 1, axis=1).repeat(n_leaders, axis=0)
+        nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
+        ctrl.update(0.0, x, nodes, period, leader_rates=np.zeros_like(nodes))
+    return time.perf_counter() - t0
+
+
 def odometry_to_state(m) -> np.ndarray | None:
     """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
     cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
@@ -233,29 +254,9 @@ class Companion:
         self._next_heartbeat = 0.0
         self._next_status = 0.0
         self._u_trim = self.params.hover_input.copy()
-        self.warmup_s = self._warm_up()
+        self.warmup_s = warm_up(self.params, self.config, self.period)
         if options.initial_role is not None:
             self.set_role(validate_role(options.initial_role, options.sysid, self.known))
-
-    def _warm_up(self) -> float:
-        """One update of each scheme on a throwaway controller, so that the
-        first real update does not pay numba's cache load (0.1-0.4 s, which
-        left the group without this helicopter's state and its followers
-        holding at the start). Returns the seconds it took."""
-        t0 = time.perf_counter()
-        x = np.zeros(NX)
-        x[2] = -10.0
-        for scheme, desired, n_leaders in (
-            (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
-            (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
-            (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
-        ):
-            ctrl = make_controller(self.params, self.config, scheme, np.array(desired), 4.0)
-            ocp = ctrl.ocp
-            nodes = np.repeat(x[None, None, :], ocp.n_steps + 1, axis=1).repeat(n_leaders, axis=0)
-            nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
-            ctrl.update(0.0, x, nodes, self.period)
-        return time.perf_counter() - t0
 
     # ------------------------------------------------------------ roles
 

@@ -34,3 +34,16 @@ def random_state(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
     x[7] = rng.uniform(-0.6, 0.6)
     x[8] = rng.uniform(-np.pi, np.pi)
     return x
+
+
+@pytest.fixture(scope="session", autouse=True)
+def numba_cache():
+    """Compile (cold cache) or load the controller's kernels once, in this
+    process, before any test starts companions: on a fresh clone several
+    companion processes would otherwise compile the same kernels at once on
+    two cores, for minutes, and flight tests would time out."""
+    from companion.process import warm_up
+    from companion.scenario import load_scenario
+
+    sc = load_scenario()
+    warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz)
