@@ -31,7 +31,6 @@ import numpy as np
 
 from companion.actuators import input_to_controls
 from companion.core.design import make_controller
-from companion.core.dynamics import rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
@@ -51,7 +50,9 @@ from companion.protocol import (
     Role,
     RoleError,
     ack,
+    odometry_to_state,
     role_from_command,
+    state_to_odometry,
     validate_role,
 )
 from companion.scenario import Scenario
@@ -77,13 +78,6 @@ class CompanionOptions:
     known_sysids: tuple[int, ...] = ()
     collision_radius_m: float | None = None  # None: the controller config's
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
-
-
-# A peer's state beyond these is not a helicopter's (a corrupt or hostile
-# frame): rejected, counted, never flown against.
-MAX_POSITION_M = 1e5
-MAX_SPEED_MPS = 200.0
-MAX_RATE_RPS = 100.0
 
 
 def _float32(v: float) -> float:
@@ -115,64 +109,6 @@ def warm_up(params, config, period: float) -> float:
         nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
         ctrl.update(0.0, x, nodes, period, leader_rates=np.zeros_like(nodes))
     return time.perf_counter() - t0
-
-
-def odometry_to_state(m) -> np.ndarray | None:
-    """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
-    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
-    values = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, *m.q)
-    if not all(math.isfinite(v) for v in values):
-        return None
-    if max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M or max(abs(m.vx), abs(m.vy), abs(m.vz)) > MAX_SPEED_MPS:
-        return None
-    if max(abs(m.rollspeed), abs(m.pitchspeed), abs(m.yawspeed)) > MAX_RATE_RPS:
-        return None
-    if abs(sum(c * c for c in m.q) - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
-        return None
-    x = np.zeros(NX)
-    x[0:3] = (m.x, m.y, m.z)
-    w, a, b, c = m.q
-    x[6] = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
-    x[7] = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
-    x[8] = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
-    v_body = np.array([m.vx, m.vy, m.vz])
-    x[3:6] = rotation(x[6], x[7], x[8]) @ v_body if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else v_body
-    x[9:12] = (m.rollspeed, m.pitchspeed, m.yawspeed)
-    return x
-
-
-def state_to_odometry(x: np.ndarray, t_us: int):
-    cr, sr = math.cos(x[6] / 2), math.sin(x[6] / 2)
-    cp, sp = math.cos(x[7] / 2), math.sin(x[7] / 2)
-    cy, sy = math.cos(x[8] / 2), math.sin(x[8] / 2)
-    q = [
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ]
-    vb = rotation(x[6], x[7], x[8]).T @ x[3:6]
-    nan21 = [math.nan] + [0.0] * 20
-    return mav.MAVLink_odometry_message(
-        t_us,
-        mav.MAV_FRAME_LOCAL_NED,
-        mav.MAV_FRAME_BODY_FRD,
-        x[0],
-        x[1],
-        x[2],
-        q,
-        vb[0],
-        vb[1],
-        vb[2],
-        x[9],
-        x[10],
-        x[11],
-        nan21,
-        nan21,
-        0,
-        mav.MAV_ESTIMATOR_TYPE_NAIVE,
-        100,
-    )
 
 
 @dataclass

@@ -35,7 +35,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.core.dynamics import rotation
 from companion.core.formation import L_ALPHA, L_L, N_LEADERS, TRACK
+from companion.core.state import NX
 from companion.link import mav
 
 ROLE_COMMAND = mav.MAV_CMD_USER_1  # 31010
@@ -153,6 +155,77 @@ def _plausible(role: Role) -> bool:
     kinds = {TRACK: "dddA", L_ALPHA: "dAdA", L_L: "ddAA"}[role.scheme]
     bound = {"d": MAX_ROLE_DISTANCE_M, "A": MAX_ROLE_ANGLE_RAD}
     return all(abs(v) <= bound[k] for v, k in zip(role.desired, kinds, strict=True))
+
+
+# A peer's state beyond these is not a helicopter's (a corrupt or hostile
+# frame): rejected, counted, never flown against.
+MAX_POSITION_M = 1e5
+MAX_SPEED_MPS = 200.0
+MAX_RATE_RPS = 100.0
+
+
+def odometry_to_state(m) -> np.ndarray | None:
+    """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
+    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
+    values = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, *m.q)
+    if not all(math.isfinite(v) for v in values):
+        return None
+    if max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M or max(abs(m.vx), abs(m.vy), abs(m.vz)) > MAX_SPEED_MPS:
+        return None
+    if max(abs(m.rollspeed), abs(m.pitchspeed), abs(m.yawspeed)) > MAX_RATE_RPS:
+        return None
+    if abs(sum(c * c for c in m.q) - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
+        return None
+    x = np.zeros(NX)
+    x[0:3] = (m.x, m.y, m.z)
+    w, a, b, c = m.q
+    x[6] = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
+    x[7] = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
+    x[8] = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+    v_body = np.array([m.vx, m.vy, m.vz])
+    x[3:6] = rotation(x[6], x[7], x[8]) @ v_body if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else v_body
+    x[9:12] = (m.rollspeed, m.pitchspeed, m.yawspeed)
+    return x
+
+
+def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles -> the unit quaternion (w, x, y, z) MAVLink carries."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def state_to_odometry(x: np.ndarray, t_us: int):
+    """The 12-state -> ODOMETRY (NED pose; twist in the body frame, FRD), as
+    companions share their state and the SITL streams it."""
+    vb = rotation(x[6], x[7], x[8]).T @ x[3:6]
+    nan21 = [math.nan] + [0.0] * 20  # covariance unknown
+    return mav.MAVLink_odometry_message(
+        t_us,
+        mav.MAV_FRAME_LOCAL_NED,
+        mav.MAV_FRAME_BODY_FRD,
+        x[0],
+        x[1],
+        x[2],
+        euler_to_quaternion(x[6], x[7], x[8]),
+        vb[0],
+        vb[1],
+        vb[2],
+        x[9],
+        x[10],
+        x[11],
+        nan21,
+        nan21,
+        0,
+        mav.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
 
 
 def role_to_command(role: Role, target_sysid: int) -> object:

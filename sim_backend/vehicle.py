@@ -27,6 +27,7 @@ import numpy as np
 from companion.actuators import controls_to_input, input_to_controls
 from companion.core.params import HeliParams
 from companion.link import REJECTIONS, Address, Codec, Signing, mav
+from companion.protocol import euler_to_quaternion, state_to_odometry
 from sim_backend.hoverhold import HoverHold
 from sim_backend.plant import Plant
 
@@ -74,18 +75,6 @@ MSG_IDS = {
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
 EARTH_RADIUS_M = 6_378_137.0
 _REPORTED: set[str] = set()
-
-
-def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
-    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
-    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
-    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
-    return (
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    )
 
 
 @dataclass
@@ -541,28 +530,7 @@ class SimVehicle:
             q = euler_to_quaternion(x[6], x[7], x[8])
             return mav.MAVLink_attitude_quaternion_message(ms, *q, x[9], x[10], x[11], [0.0] * 4)
         if name == "ODOMETRY":
-            q = euler_to_quaternion(x[6], x[7], x[8])
-            r = _rotation_t(x)  # body velocities: ODOMETRY's twist is in the child (body) frame
-            v_body = r @ x[3:6]
-            nan21 = [math.nan] + [0.0] * 20
-            return mav.MAVLink_odometry_message(
-                us,
-                mav.MAV_FRAME_LOCAL_NED,
-                mav.MAV_FRAME_BODY_FRD,
-                x[0],
-                x[1],
-                x[2],
-                q,
-                *v_body,
-                x[9],
-                x[10],
-                x[11],
-                nan21,
-                nan21,
-                0,
-                mav.MAV_ESTIMATOR_TYPE_NAIVE,
-                100,
-            )
+            return state_to_odometry(x, us)
         if name == "GLOBAL_POSITION_INT":
             lat0, lon0, alt0 = self.options.home
             lat = lat0 + math.degrees(x[0] / EARTH_RADIUS_M)
@@ -613,9 +581,3 @@ def _param_name(raw) -> str:
     if isinstance(raw, bytes):
         raw = raw.decode("ascii", "replace")
     return str(raw).rstrip("\x00")
-
-
-def _rotation_t(x: np.ndarray) -> np.ndarray:
-    from companion.core.dynamics import rotation
-
-    return rotation(x[6], x[7], x[8]).T
