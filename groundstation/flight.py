@@ -335,7 +335,10 @@ def fly(
                 args.append("--lockstep")
             spawn(f"companion{s}", args)
         # Roles: every companion must acknowledge before the flight can start.
-        results = assign_roles(link, formation.roles, comp_addr, timeout=60.0, stop=lambda: interrupted)
+        # Every companion loads (or, on a cold cache, compiles) its kernels before
+        # it answers: on two cores a big group needs more than a minute.
+        timeout = max(60.0, 30.0 + 3.0 * len(scenario.sysids))
+        results = assign_roles(link, formation.roles, comp_addr, timeout=timeout, stop=lambda: interrupted)
         refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
         if refused and not interrupted:
             raise FlightError(
