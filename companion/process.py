@@ -365,9 +365,11 @@ class Companion:
             fresh = addr not in self.subscribers
             self.subscribers[addr] = time.monotonic() + 5.0
             if fresh and self._last_state_frame is not None:
-                # A new follower gets the current state at once (lockstep: it may be waiting for it).
+                # A new follower gets the current state at once (lockstep: it may be
+                # waiting for it), encoded anew: with signing, the same bytes again
+                # would be a replay to a follower that had them before its lapse.
                 try:
-                    self.net_sock.sendto(self._last_state_frame, addr)
+                    self.net_sock.sendto(self.codec.encode(state_to_odometry(self.x, round(self.t * 1e6))), addr)
                 except OSError:
                     self.counters["tx_errors"] += 1
         self._send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, m.get_srcSystem(), m.get_srcComponent()), addr)
