@@ -23,7 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np
 
-from companion.config import load_heli_params
+from companion.config.loader import load_heli_params
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
 from sim_backend.inprocess import Role, Vehicle, fly

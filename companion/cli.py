@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--duration", type=float, metavar="S", help="stop at this vehicle time")
     ap.add_argument("--summary", metavar="FILE", help="write the loop statistics and counters as JSON at exit")
-    from companion.link import add_signing_arguments
+    from companion.mav.signing import add_signing_arguments
 
     add_signing_arguments(ap)
     return ap
@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _initial_role(args, parser):
     from companion.core.formation import L_ALPHA, L_L, TRACK
-    from companion.protocol import Role
+    from companion.mav.protocol import Role
 
     if args.role == "leader":
         if args.scheme:
@@ -104,20 +104,21 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["bench"]:
-        from companion.bench import main as bench_main
+        from benchmarks.controller import main as bench_main
 
         return bench_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
-    from companion.config import ConfigError
-    from companion.link import AddressError, KeyFileError, parse_address, signing_from_args
-    from companion.protocol import RoleError, validate_role
+    from companion.config.loader import ConfigError
+    from companion.mav.link import AddressError, parse_address
+    from companion.mav.protocol import RoleError, validate_role
+    from companion.mav.signing import KeyFileError, signing_from_args
 
     if not 1 <= args.sysid <= 250:
         parser.error(f"--sysid {args.sysid}: must be 1..250")
     try:
-        from companion.process import Companion, CompanionOptions
-        from companion.scenario import load_scenario
+        from companion.config.scenario import load_scenario
+        from companion.node.process import Companion, CompanionOptions
 
         vehicle = parse_address(args.vehicle or f"udpout:127.0.0.1:{14560 + args.sysid}")
         listen = parse_address(args.listen or f"udpin:127.0.0.1:{NETWORK_BASE_PORT + args.sysid}")

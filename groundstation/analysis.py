@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.link import Codec
-from sim_backend.simulator import read_state_log
+from companion.config.statelog import read_state_log
+from companion.mav.codec import Codec
 
 
 def read_tlog(path: Path):

@@ -27,7 +27,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from companion.link import add_signing_arguments
+    from companion.mav.signing import add_signing_arguments
 
     ap = argparse.ArgumentParser(prog="heliform-gcs", description="heliform ground station")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _role_from_args(args, parser):
     from companion.core.formation import L_ALPHA, L_L, TRACK
-    from companion.protocol import Role
+    from companion.mav.protocol import Role
 
     vals = (0.0, 0.0, 0.0, 0.0)
     if args.params is not None:
@@ -133,9 +133,9 @@ def _main(argv: list[str] | None = None) -> int:
     if not argv:
         argv = ["fly"]
     args = parser.parse_args(argv)
-    from companion.config import ConfigError
-    from companion.link import AddressError
-    from companion.protocol import RoleError
+    from companion.config.loader import ConfigError
+    from companion.mav.link import AddressError
+    from companion.mav.protocol import RoleError
 
     try:
         if args.command == "fly":
@@ -144,7 +144,7 @@ def _main(argv: list[str] | None = None) -> int:
             return _plot(args.tlog, args.out)
         if args.command == "keygen":
             return _keygen(args)
-        from companion.link import signing_from_args
+        from companion.mav.signing import signing_from_args
         from groundstation.live import find_flight
 
         signing = signing_from_args(args)
@@ -164,7 +164,7 @@ def _main(argv: list[str] | None = None) -> int:
 
 
 def _keygen(args) -> int:
-    from companion.link import key_fingerprint, key_from_passphrase, write_signing_key
+    from companion.mav.signing import key_fingerprint, key_from_passphrase, write_signing_key
 
     key = key_from_passphrase(args.passphrase) if args.passphrase is not None else os.urandom(32)
     write_signing_key(args.keyfile, key, force=args.force)
@@ -173,8 +173,8 @@ def _keygen(args) -> int:
 
 
 def _fly(args) -> int:
-    from companion.link import signing_from_args
-    from companion.scenario import load_scenario
+    from companion.config.scenario import load_scenario
+    from companion.mav.signing import signing_from_args
 
     signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
@@ -260,7 +260,7 @@ def _status(ref, args) -> int:
 
 
 def _assign(ref, args, parser) -> int:
-    from companion.protocol import validate_role
+    from companion.mav.protocol import validate_role
     from groundstation.live import send_roles
 
     # With a flight file every helicopter is known; with explicit addresses the

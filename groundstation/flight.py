@@ -29,9 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-from companion.link import Codec, Signing, load_signing_key, mav, split_frames
-from companion.protocol import COMPANION_COMPID, GCS_SYSID, ROLE_COMMAND, Role, role_to_command
-from companion.scenario import Scenario
+from companion.config.scenario import Scenario
+from companion.mav.codec import Codec, mav, split_frames
+from companion.mav.protocol import COMPANION_COMPID, GCS_SYSID, ROLE_COMMAND, Role, role_to_command
+from companion.mav.signing import Signing, load_signing_key
 from groundstation.formation import Formation
 
 GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import ConfigError, Section, load_yaml
+from companion.config.loader import ConfigError, Section, load_yaml
 from companion.core.formation import L_ALPHA, L_L, TRACK
-from companion.protocol import Role
+from companion.mav.protocol import Role
 
 SCHEMA = "heliform/formation/1"
 

@@ -16,9 +16,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from companion.config import ConfigError
-from companion.link import AddressError, Signing, mav, parse_address
-from companion.protocol import REASONS, STATE_NAMES, Role
+from companion.config.loader import ConfigError
+from companion.mav.codec import mav
+from companion.mav.link import AddressError, parse_address
+from companion.mav.protocol import REASONS, STATE_NAMES, Role
+from companion.mav.signing import Signing
 from groundstation.flight import GroundLink, assign_roles
 from groundstation.formation import Formation, load_formation, plan_transition
 

@@ -19,15 +19,16 @@ import subprocess
 import sys
 import time
 
-from companion.link import AddressError, Codec, mav, split_frames
+from companion.mav.codec import Codec, mav, split_frames
+from companion.mav.link import AddressError
 
 SIZES = (1, 6, 24, 48)
 
 
 def client(base_port: int, n: int, seconds: float) -> None:
     """The scripted side (runs in its own process)."""
-    from companion.actuators import input_to_controls
-    from companion.config import load_heli_params
+    from companion.config.loader import load_heli_params
+    from companion.mav.actuators import input_to_controls
     from sim_backend.vehicle import OFFBOARD
 
     params = load_heli_params()
@@ -81,7 +82,7 @@ def client(base_port: int, n: int, seconds: float) -> None:
 
 
 def run_size(n: int, sim_seconds: float) -> dict:
-    from companion.scenario import TurbulenceSpec, VehicleSpec, load_scenario
+    from companion.config.scenario import TurbulenceSpec, VehicleSpec, load_scenario
     from sim_backend.simulator import SimOptions, Simulator
 
     base = load_scenario()

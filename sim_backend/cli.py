@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--summary", metavar="FILE", help="write the end-of-run counters as JSON")
     ap.add_argument("--bench", action="store_true", help="run the lockstep benchmark instead of a flight")
     ap.add_argument("--bench-json", action="store_true", help="with --bench: print JSON")
-    from companion.link import add_signing_arguments
+    from companion.mav.signing import add_signing_arguments
 
     add_signing_arguments(ap)
     return ap
@@ -88,8 +88,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    from companion.config import ConfigError
-    from companion.link import AddressError, parse_address, signing_from_args
+    from companion.config.loader import ConfigError
+    from companion.mav.link import AddressError, parse_address
+    from companion.mav.signing import signing_from_args
 
     if args.bench:
         from sim_backend.bench import main as bench_main
@@ -100,7 +101,7 @@ def _main(argv: list[str] | None = None) -> int:
         for a in outs:
             if a.mode != "out":
                 raise AddressError(f"--out {a}: an output must be udpout:HOST:PORT (or HOST:PORT)")
-        from companion.scenario import load_scenario
+        from companion.config.scenario import load_scenario
         from sim_backend.simulator import SimOptions, Simulator
 
         scenario = load_scenario(args.scenario)

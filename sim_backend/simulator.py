@@ -19,26 +19,24 @@ for bit, in the state log (lockstep with deterministic clients).
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import selectors
 import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
-from pathlib import Path
-from typing import BinaryIO
 
 import numpy as np
 
+from companion.config.scenario import Scenario
+from companion.config.statelog import StateLog
 from companion.core.params import HeliParams
-from companion.link import Address, Signing, udp_socket
-from companion.scenario import Scenario
+from companion.mav.link import Address, udp_socket
+from companion.mav.signing import Signing
 from sim_backend.vehicle import OFFBOARD, SimVehicle, VehicleOptions
 from sim_backend.wind import Wind
 
 MAX_DATAGRAMS_PER_PUMP = 256  # per socket: a flood cannot stall a step
-LOG_MAGIC = b"HFSTATE1\n"
 
 
 @dataclass(frozen=True)
@@ -72,45 +70,6 @@ def draw_truth(nominal: HeliParams, pct: float, rng: np.random.Generator) -> Hel
     m, i, c = rng.uniform(1 - a, 1 + a, 3)
     drag = tuple(c * v for v in nominal.drag_nspm)
     return nominal.perturbed(m, i, drag_nspm=drag)
-
-
-class StateLog:
-    """Every step's time and every vehicle's state and input, float64,
-    appended and flushed as it goes (a killed run keeps what it wrote)."""
-
-    def __init__(self, path: str | Path, sysids: tuple[int, ...], meta: dict) -> None:
-        self.path = Path(path)
-        self._f: BinaryIO = self.path.open("wb")
-        header = json.dumps({"sysids": list(sysids), "fields": "t, then per vehicle x[12] u[4]", **meta})
-        self._f.write(LOG_MAGIC + header.encode() + b"\n")
-        self._n = len(sysids)
-
-    def write(self, t: float, vehicles: list[SimVehicle]) -> None:
-        rec = np.empty(1 + 16 * self._n)
-        rec[0] = t
-        for k, v in enumerate(vehicles):
-            rec[1 + 16 * k : 13 + 16 * k] = v.plant.x
-            rec[13 + 16 * k : 17 + 16 * k] = v.applied
-        self._f.write(rec.tobytes())
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def read_state_log(path: str | Path) -> tuple[dict, np.ndarray]:
-    """(header, records (steps, 1 + 16 n)) of a state log."""
-    data = Path(path).read_bytes()
-    if not data.startswith(LOG_MAGIC):
-        raise ValueError(f"{path}: not a heliform state log")
-    end = data.index(b"\n", len(LOG_MAGIC))
-    header = json.loads(data[len(LOG_MAGIC) : end])
-    width = 1 + 16 * len(header["sysids"])
-    body = data[end + 1 :]
-    n = len(body) // (8 * width)
-    return header, np.frombuffer(body[: n * width * 8], dtype=np.float64).reshape(n, width)
 
 
 class Simulator:
@@ -207,7 +166,7 @@ class Simulator:
         self.step_index += 1
         self.t = self.step_index * self.dt
         if self.log is not None:
-            self.log.write(self.t, self.vehicles)
+            self.log.write(self.t, [(v.plant.x, v.applied) for v in self.vehicles])
 
     def _lockstep_step(self) -> None:
         t_us = round(self.t * 1e6)

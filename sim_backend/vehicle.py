@@ -24,10 +24,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.actuators import controls_to_input, input_to_controls
 from companion.core.params import HeliParams
-from companion.link import REJECTIONS, Address, Codec, Signing, mav
-from companion.protocol import euler_to_quaternion, state_to_odometry
+from companion.mav.actuators import controls_to_input, input_to_controls
+from companion.mav.codec import REJECTIONS, Codec, mav
+from companion.mav.link import Address
+from companion.mav.protocol import euler_to_quaternion, state_to_odometry
+from companion.mav.signing import Signing
 from sim_backend.hoverhold import HoverHold
 from sim_backend.plant import Plant
 

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from companion.scenario import GustSpec, TurbulenceSpec
+from companion.config.scenario import GustSpec, TurbulenceSpec
 
 
 def gust_profile(t: float, gust: GustSpec) -> float:

@@ -12,7 +12,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np
 import pytest
 
-from companion.config import load_heli_params
+from companion.config.loader import load_heli_params
 from companion.core.params import HeliParams
 
 
@@ -27,23 +27,14 @@ def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
 
 
-def random_state(rng: np.random.Generator, scale: float = 1.0) -> np.ndarray:
-    """A state away from singularities: |pitch| < 0.6 rad."""
-    x = rng.normal(size=12) * scale
-    x[6] = rng.uniform(-0.8, 0.8)
-    x[7] = rng.uniform(-0.6, 0.6)
-    x[8] = rng.uniform(-np.pi, np.pi)
-    return x
-
-
 @pytest.fixture(scope="session", autouse=True)
 def numba_cache():
     """Compile (cold cache) or load the controller's kernels once, in this
     process, before any test starts companions: on a fresh clone several
     companion processes would otherwise compile the same kernels at once on
     two cores, for minutes, and flight tests would time out."""
-    from companion.process import warm_up
-    from companion.scenario import load_scenario
+    from companion.config.scenario import load_scenario
+    from companion.node.process import warm_up
 
     sc = load_scenario()
     warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz)

@@ -1,0 +1,1 @@
+"""Files in, frozen records out: helicopter parameters, scenarios, the state log."""

@@ -1,0 +1,308 @@
+"""The MAVLink 2 wire, thinly: one codec per system, checked against pymavlink.
+
+Every heliform process encodes and decodes MAVLink through this module and
+nothing else touches pymavlink's parser directly. A datagram is parsed on
+its own: a truncated or corrupt frame never leaks into the next datagram,
+and every rejection is counted by reason.
+
+With a :class:`~companion.mav.signing.Signing` every frame sent is signed,
+and a frame received is accepted only with a good signature and a timestamp
+newer than the last one of its stream (link id, system, component) -- or,
+unsigned, when the policy lets read-only requests in. The signature is
+checked before the stream's timestamp moves, so a forged frame with a
+far-future timestamp cannot lock the real sender out (docs/security.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import struct
+from collections import Counter
+from typing import Any
+
+from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.generator.mavcrc import x25crc
+
+from companion.mav.signing import SIGNING_NEW_STREAM_S, Signing, is_readonly, signing_timestamp
+
+try:  # pymavlink depends on fastcrc and uses it the same way
+    from fastcrc.crc16 import mcrf4xx as _fast_crc
+except ImportError:  # pragma: no cover
+    _fast_crc = None
+
+# pymavlink's dialect module holds the message classes and constants; it is
+# the only pymavlink import the rest of heliform needs (``link.mav``).
+mav = mavlink2
+
+
+_SCALAR_SPECS: dict[type, tuple] = {}
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+def _crc(data: bytes) -> int:
+    """CRC-16/MCRF4XX (X.25) as MAVLink uses it; fastcrc when installed."""
+    if _fast_crc is not None:
+        return _fast_crc(data)
+    return x25crc(data).crc
+
+
+def split_frames(data: bytes) -> list[tuple[int, int]] | None:
+    """[(start, end)] of the MAVLink frames that tile ``data`` exactly, by
+    their length fields; None if they do not (then the stream parser decides)."""
+    n = len(data)
+    pos = 0
+    out = []
+    while pos < n:
+        magic = data[pos]
+        if magic == 0xFD:
+            if pos + 3 > n:
+                return None
+            end = pos + data[pos + 1] + 12 + (13 if data[pos + 2] & 1 else 0)
+        elif magic == 0xFE:
+            if pos + 2 > n:
+                return None
+            end = pos + data[pos + 1] + 8
+        else:
+            return None
+        if end > n:
+            return None
+        out.append((pos, end))
+        pos = end
+    return out or None
+
+
+def _decode_plan(cls: type) -> tuple:
+    """(class, unpacker, crc_extra, [(start, length)] per constructor argument)."""
+    lengths = list(cls.lengths)
+    starts = [sum(lengths[:k]) for k in range(len(lengths))]
+    fields = [(starts[o], lengths[o]) for o in cls.orders]
+    return cls, cls.unpacker, cls.crc_extra, fields
+
+
+_FAST_DECODE = {
+    c.id: _decode_plan(c)
+    for c in (
+        mavlink2.MAVLink_heartbeat_message,
+        mavlink2.MAVLink_attitude_message,
+        mavlink2.MAVLink_local_position_ned_message,
+        mavlink2.MAVLink_set_actuator_control_target_message,
+        mavlink2.MAVLink_odometry_message,
+    )
+}
+
+
+# Every reason a Codec drops a frame, as counter keys.
+REJECTIONS = ("bad_crc", "unknown_id", "truncated", "malformed", "bad_signature", "replay", "unsigned_rejected")
+
+
+class Codec:
+    """One MAVLink system's encoder and a per-datagram parser with counters.
+
+    ``counters`` keys: ``rx_datagrams``, ``rx_messages``, ``bad_crc``,
+    ``unknown_id``, ``truncated``, ``malformed``, ``tx_messages``; with
+    signing also ``bad_signature``, ``replay`` (a timestamp not newer than
+    its stream's, or a new stream more than a minute old),
+    ``unsigned_rejected`` and ``unsigned_accepted`` (read-only requests let
+    in by the policy).
+    """
+
+    def __init__(self, sysid: int, compid: int = 1, signing: Signing | None = None) -> None:
+        self.mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        # Frames are parsed by a second MAVLink object that holds no key:
+        # signatures and replays are checked here (``_admit``), in an order
+        # pymavlink does not use (signature first, then the timestamp).
+        self._rx = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=compid)
+        self._rx.robust_parsing = True
+        self.sysid = sysid
+        self.compid = compid
+        self.counters: Counter[str] = Counter()
+        self.signing = signing
+        self._streams: dict[tuple[int, int, int], int] = {}
+        self._newest = 0  # the newest good timestamp seen, ours included
+        if signing is not None:
+            sg = self.mav.signing
+            sg.secret_key = signing.key
+            sg.link_id = signing.link_id
+            sg.sign_outgoing = True
+            sg.timestamp = signing_timestamp()
+
+    def encode(self, msg: Any) -> bytes:
+        """One frame, with the sequence number advanced as MAVLink.send does
+        (receivers count lost packets by its gaps); signed with a timestamp
+        that never goes back and never falls behind the clock."""
+        self.counters["tx_messages"] += 1
+        mav_ = self.mav
+        if self.signing is not None:
+            mav_.signing.timestamp = max(mav_.signing.timestamp, signing_timestamp())
+        buf = msg.pack(mav_)
+        mav_.seq = (mav_.seq + 1) % 256
+        mav_.total_packets_sent += 1
+        mav_.total_bytes_sent += len(buf)
+        return buf
+
+    def encode_scalars(self, cls: type, *values: float) -> bytes:
+        """The frame ``cls(*values).pack()`` would give, built without the
+        message object: the simulator sends two of these per vehicle per
+        step. Only for messages of scalar fields whose wire order is their
+        declaration order (checked); signing falls back to pymavlink."""
+        if self.signing is not None:
+            return self.encode(cls(*values))
+        self.counters["tx_messages"] += 1
+        mav_ = self.mav
+        spec = _SCALAR_SPECS.get(cls)
+        if spec is None:
+            if list(cls.fieldnames) != list(cls.ordered_fieldnames) or any(cls.array_lengths):
+                raise TypeError(f"{cls.__name__} is not a plain scalar message")
+            spec = _SCALAR_SPECS[cls] = (cls.unpacker, cls.id, cls.crc_extra)
+        unpacker, msgid, crc_extra = spec
+        payload = unpacker.pack(*values)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
+            plen -= 1
+        head = _HEADER.pack(0xFD, plen, 0, 0, mav_.seq, mav_.srcSystem, mav_.srcComponent, msgid & 0xFFFF, msgid >> 16)
+        body = head + payload[:plen]
+        crc = _crc(body[1:] + bytes((crc_extra,)))
+        mav_.seq = (mav_.seq + 1) % 256
+        mav_.total_packets_sent += 1
+        mav_.total_bytes_sent += len(body) + 2
+        return body + _CRC.pack(crc)
+
+    def decode(self, datagram: bytes) -> list[Any]:
+        """The valid messages in one datagram; everything else is counted.
+
+        A datagram that is a whole number of frames (the usual case: one, or
+        a vehicle's state messages sent together) is decoded frame by frame
+        with pymavlink's frame decoder, or for the hot 100 Hz messages a
+        faster one giving the same result; anything else goes through
+        pymavlink's byte-at-a-time parser.
+        """
+        self.counters["rx_datagrams"] += 1
+        frames = split_frames(datagram)
+        if frames is None:
+            return self._decode_stream(datagram)
+        out = []
+        for a, b in frames:
+            frame = datagram[a:b]
+            m = None
+            if frame[0] == 0xFD and frame[2] & ~1 == 0:
+                plan = _FAST_DECODE.get(frame[7] | frame[8] << 8 | frame[9] << 16)
+                if plan is not None:
+                    m = self._decode_fast(frame, plan)
+                    if m is None:
+                        continue
+            if m is None:
+                try:
+                    m = self._rx.decode(bytearray(frame))
+                except mavlink2.MAVError as exc:
+                    self._count_reason(str(exc))
+                    continue
+                except Exception:
+                    self.counters["malformed"] += 1
+                    continue
+                if isinstance(m, mavlink2.MAVLink_unknown):
+                    self.counters["unknown_id"] += 1
+                    continue
+            if self.signing is not None and not self._admit(m, frame):
+                continue
+            self.counters["rx_messages"] += 1
+            out.append(m)
+        return out
+
+    def _decode_stream(self, datagram: bytes) -> list[Any]:
+        """A datagram that is not a whole number of frames: its valid frames,
+        and at least one rejection counted for the rest (pymavlink's parser
+        skips some garbage, such as bytes before a start marker, silently)."""
+        out = []
+        parser = self._rx
+        rejected = sum(self.counters[k] for k in REJECTIONS)
+        try:
+            msgs = parser.parse_buffer(datagram) or []
+        except Exception:
+            self.counters["malformed"] += 1
+            msgs = []
+        for m in msgs:
+            kind = m.get_type()
+            if kind == "BAD_DATA":
+                self._count_reason(str(getattr(m, "reason", "")))
+                continue
+            if kind == "UNKNOWN" or isinstance(m, mavlink2.MAVLink_unknown):
+                self.counters["unknown_id"] += 1
+                continue
+            if self.signing is not None and not self._admit(m, bytes(m.get_msgbuf())):
+                continue
+            out.append(m)
+        self.counters["rx_messages"] += len(out)
+        # A frame cut short by the end of the datagram stays in the parser's
+        # buffer: count it and drop it, so it cannot corrupt the next one.
+        if len(parser.buf) - parser.buf_index > 0:
+            self.counters["truncated"] += 1
+            parser.buf = bytearray()
+            parser.buf_index = 0
+            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            parser.have_prefix_error = False
+        if sum(self.counters[k] for k in REJECTIONS) == rejected:
+            self.counters["malformed"] += 1
+        return out
+
+    def _admit(self, m: Any, frame: bytes) -> bool:
+        """Signing policy for one CRC-valid frame: a good signature and a
+        fresh timestamp, or an unsigned read-only request if allowed."""
+        signed = frame[0] == 0xFD and frame[2] & 1 and len(frame) >= 25
+        if not signed:
+            if self.signing.allow_unsigned_readonly and is_readonly(m):
+                self.counters["unsigned_accepted"] += 1
+                return True
+            self.counters["unsigned_rejected"] += 1
+            return False
+        sig = hashlib.sha256(self.signing.key + frame[:-6]).digest()[:6]
+        if sig != frame[-6:]:
+            self.counters["bad_signature"] += 1
+            return False
+        stamp = int.from_bytes(frame[-12:-6], "little")
+        stream = (frame[-13], frame[5], frame[6])
+        last = self._streams.get(stream)
+        now = max(self._newest, signing_timestamp())
+        if (last is not None and stamp <= last) or (last is None and stamp < now - int(SIGNING_NEW_STREAM_S * 1e5)):
+            self.counters["replay"] += 1
+            return False
+        self._streams[stream] = stamp
+        self._newest = max(self._newest, stamp)
+        m._signed = True
+        return True
+
+    def _decode_fast(self, frame: bytes, plan: tuple) -> Any | None:
+        """A MAVLink 2 frame of a hot message (the state and actuator
+        messages sent at 100 Hz): the same checks and result as pymavlink's
+        decoder (a differential test holds them together); None if rejected."""
+        cls, unpacker, crc_extra, fields = plan
+        plen = frame[1]
+        end = 10 + plen
+        if len(frame) != end + 2 + (13 if frame[2] & 1 else 0):
+            self.counters["malformed"] += 1
+            return None
+        if _crc(frame[1:end] + bytes((crc_extra,))) != (frame[end] | frame[end + 1] << 8):
+            self.counters["bad_crc"] += 1
+            return None
+        payload = frame[10:end]
+        if plen < unpacker.size:
+            payload = payload + bytes(unpacker.size - plen)
+        t = unpacker.unpack(payload[: unpacker.size])
+        m = cls(*[t[a] if length == 1 else list(t[a : a + length]) for a, length in fields])
+        msgid = frame[7] | frame[8] << 8 | frame[9] << 16
+        m._header = mavlink2.MAVLink_header(msgid, frame[2], frame[3], plen, frame[4], frame[5], frame[6])
+        m._payload = payload[:plen]
+        m._crc = frame[end] | frame[end + 1] << 8
+        m._msgbuf = bytearray(frame)
+        return m
+
+    def _count_reason(self, reason: str) -> None:
+        if "CRC" in reason:
+            self.counters["bad_crc"] += 1
+        elif "signature" in reason.lower():
+            self.counters["bad_signature"] += 1
+        elif "unknown MAVLink message ID" in reason:
+            self.counters["unknown_id"] += 1
+        else:
+            self.counters["malformed"] += 1

@@ -1,0 +1,261 @@
+"""The formation protocol on top of MAVLink (docs/protocol.md).
+
+Everything here is standard MAVLink 2 (common.xml); heliform only gives two
+user command ids a meaning and names its status values:
+
+* **Role** -- ``COMMAND_LONG`` with ``command = MAV_CMD_USER_1`` (31010) to
+  the companion (its helicopter's system id, component 191):
+
+  ====== ===================================================================
+  param1 scheme: 0 track (the scenario's path), 1 l-alpha, 2 l-l
+  param2 leaders: leader1 + 256 * leader2 (system ids; 0: none / the path)
+  param3 transition time [s] from the current desired values (0: a step)
+  param4 desired y1 [m]: l12 / l13 / x_f
+  param5 desired y2: alpha12 [rad] / l23 [m] / y_f [m]
+  param6 desired y3: z12 [m] / beta123 [rad] / z_f [m]
+  param7 desired y4: yaw relative to the (first) leader's [rad]
+  ====== ===================================================================
+
+  Answered by ``COMMAND_ACK``: ACCEPTED, or DENIED with ``result_param2`` a
+  reason code (``REASONS``) and a STATUSTEXT with the reason in words. A
+  repeat of the role being flown is accepted and changes nothing
+  (idempotent: the ground station retries until it has an ACK).
+* **Status** -- about 5 Hz from every companion: ``NAMED_VALUE_FLOAT`` and
+  ``NAMED_VALUE_INT`` (``STATUS_FLOATS``, ``STATUS_INTS``), which MAVProxy
+  and QGroundControl list and plot as they are.
+* **State sharing** -- each companion publishes its helicopter's state as
+  ``ODOMETRY`` (NED position, attitude quaternion, body-frame velocity and
+  rates, ``time_usec`` = the vehicle's clock) at the control rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.dynamics import rotation
+from companion.core.formation import L_ALPHA, L_L, N_LEADERS, TRACK
+from companion.core.state import NX
+from companion.mav.codec import mav
+
+ROLE_COMMAND = mav.MAV_CMD_USER_1  # 31010
+COMPANION_COMPID = mav.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+GCS_SYSID = 255
+
+# Reason codes in COMMAND_ACK.result_param2 when a role is refused.
+REASONS = {
+    1: "unknown scheme",
+    2: "non-finite value",
+    3: "a helicopter cannot lead itself",
+    4: "l-l needs two distinct leaders",
+    5: "unknown leader",
+    6: "the scheme takes one leader",
+    7: "geometry no triangle can have",
+    8: "transition time must be >= 0",
+    9: "track follows the path: leader must be 0",
+    10: "no path in the configuration",
+    11: "value out of range",
+}
+
+# A role beyond these is no formation anyone flies (a corrupt or hostile
+# command): refused with reason 11. Distances and offsets in m, angles in rad
+# (wrapped by the controller, so a few turns is already absurd), time in s.
+MAX_ROLE_DISTANCE_M = 1000.0
+MAX_ROLE_ANGLE_RAD = 4 * math.pi
+MAX_TRANSITION_S = 3600.0
+REASON_CODES = {v: k for k, v in REASONS.items()}
+
+# Companion states (NAMED_VALUE_INT "cstate").
+WAITING, FLYING, HOLD_LEADER_LOST, HOLD_REINIT, VEHICLE_LOST = range(5)
+STATE_NAMES = {
+    WAITING: "waiting",
+    FLYING: "flying",
+    HOLD_LEADER_LOST: "hold: leader lost",
+    HOLD_REINIT: "hold: re-init",
+    VEHICLE_LOST: "vehicle link lost",
+}
+
+STATUS_FLOATS = (
+    "ferr_m",
+    "e1",
+    "e2",
+    "e3",
+    "e4",
+    "d1",
+    "d2",
+    "d3",
+    "d4",
+    "fnorm",
+    "solve_us",
+    "lat_us",
+    "age1_ms",
+    "age2_ms",
+)
+STATUS_INTS = ("cstate", "gm_iter", "role", "lead1", "lead2", "misses")
+
+
+class RoleError(ValueError):
+    """A role that cannot be flown; ``code`` is its ``REASONS`` key."""
+
+    def __init__(self, reason: str) -> None:
+        super().__init__(reason)
+        self.code = REASON_CODES.get(reason, 0)
+
+
+@dataclass(frozen=True)
+class Role:
+    """A follower's role in SI units and radians (degrees only at the CLI/files)."""
+
+    scheme: int
+    leaders: tuple[int, ...]  # () for track
+    desired: tuple[float, float, float, float]
+    transition_s: float = 0.0
+
+    def same_as(self, other: Role | None) -> bool:
+        """Equal up to float32 rounding of the wire (what makes a repeat idempotent)."""
+        if other is None or self.scheme != other.scheme or self.leaders != other.leaders:
+            return False
+        return bool(np.allclose(self.desired, other.desired, rtol=1e-6, atol=1e-6))
+
+
+def validate_role(role: Role, own_sysid: int, known: set[int] | None = None) -> Role:
+    """The role if it can be flown, else RoleError with the reason."""
+    if role.scheme not in N_LEADERS:
+        raise RoleError("unknown scheme")
+    if not all(math.isfinite(v) for v in (*role.desired, role.transition_s)):
+        raise RoleError("non-finite value")
+    if role.transition_s < 0:
+        raise RoleError("transition time must be >= 0")
+    if role.transition_s > MAX_TRANSITION_S or not _plausible(role):
+        raise RoleError("value out of range")
+    if role.scheme == TRACK:
+        if role.leaders:
+            raise RoleError("track follows the path: leader must be 0")
+        return role
+    if own_sysid in role.leaders:
+        raise RoleError("a helicopter cannot lead itself")
+    if role.scheme == L_L and (len(role.leaders) != 2 or role.leaders[0] == role.leaders[1]):
+        raise RoleError("l-l needs two distinct leaders")
+    if role.scheme == L_ALPHA and len(role.leaders) != 1:
+        raise RoleError("the scheme takes one leader")
+    if known is not None and any(s not in known for s in role.leaders):
+        raise RoleError("unknown leader")
+    if role.scheme == L_ALPHA and role.desired[0] <= 0:
+        raise RoleError("geometry no triangle can have")
+    if role.scheme == L_L and (role.desired[0] <= 0 or role.desired[1] <= 0):
+        raise RoleError("geometry no triangle can have")
+    return role
+
+
+def _plausible(role: Role) -> bool:
+    """Each desired value within its kind's bound (see MAX_ROLE_*)."""
+    # track: x, y, z offsets and yaw; l-alpha: l, alpha, z, yaw; l-l: l1, l2, beta, yaw.
+    kinds = {TRACK: "dddA", L_ALPHA: "dAdA", L_L: "ddAA"}[role.scheme]
+    bound = {"d": MAX_ROLE_DISTANCE_M, "A": MAX_ROLE_ANGLE_RAD}
+    return all(abs(v) <= bound[k] for v, k in zip(role.desired, kinds, strict=True))
+
+
+# A peer's state beyond these is not a helicopter's (a corrupt or hostile
+# frame): rejected, counted, never flown against.
+MAX_POSITION_M = 1e5
+MAX_SPEED_MPS = 200.0
+MAX_RATE_RPS = 100.0
+
+
+def odometry_to_state(m) -> np.ndarray | None:
+    """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
+    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
+    values = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, *m.q)
+    if not all(math.isfinite(v) for v in values):
+        return None
+    if max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M or max(abs(m.vx), abs(m.vy), abs(m.vz)) > MAX_SPEED_MPS:
+        return None
+    if max(abs(m.rollspeed), abs(m.pitchspeed), abs(m.yawspeed)) > MAX_RATE_RPS:
+        return None
+    if abs(sum(c * c for c in m.q) - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
+        return None
+    x = np.zeros(NX)
+    x[0:3] = (m.x, m.y, m.z)
+    w, a, b, c = m.q
+    x[6] = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
+    x[7] = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
+    x[8] = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+    v_body = np.array([m.vx, m.vy, m.vz])
+    x[3:6] = rotation(x[6], x[7], x[8]) @ v_body if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else v_body
+    x[9:12] = (m.rollspeed, m.pitchspeed, m.yawspeed)
+    return x
+
+
+def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """ZYX Euler angles -> the unit quaternion (w, x, y, z) MAVLink carries."""
+    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
+    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
+    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+def state_to_odometry(x: np.ndarray, t_us: int):
+    """The 12-state -> ODOMETRY (NED pose; twist in the body frame, FRD), as
+    companions share their state and the SITL streams it."""
+    vb = rotation(x[6], x[7], x[8]).T @ x[3:6]
+    nan21 = [math.nan] + [0.0] * 20  # covariance unknown
+    return mav.MAVLink_odometry_message(
+        t_us,
+        mav.MAV_FRAME_LOCAL_NED,
+        mav.MAV_FRAME_BODY_FRD,
+        x[0],
+        x[1],
+        x[2],
+        euler_to_quaternion(x[6], x[7], x[8]),
+        vb[0],
+        vb[1],
+        vb[2],
+        x[9],
+        x[10],
+        x[11],
+        nan21,
+        nan21,
+        0,
+        mav.MAV_ESTIMATOR_TYPE_NAIVE,
+        100,
+    )
+
+
+def role_to_command(role: Role, target_sysid: int) -> object:
+    """The COMMAND_LONG that asks ``target_sysid``'s companion to fly ``role``."""
+    lead = ((*role.leaders, 0, 0))[:2]
+    return mav.MAVLink_command_long_message(
+        target_sysid,
+        COMPANION_COMPID,
+        ROLE_COMMAND,
+        0,
+        float(role.scheme),
+        float(lead[0] + 256 * lead[1]),
+        float(role.transition_s),
+        *(float(v) for v in role.desired),
+    )
+
+
+def role_from_command(msg) -> Role:
+    """Decode a role COMMAND_LONG (RoleError if it cannot even be read)."""
+    params = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+    if not all(math.isfinite(p) for p in params):
+        raise RoleError("non-finite value")
+    scheme = round(msg.param1)
+    packed = round(msg.param2)
+    if scheme != msg.param1 or packed != msg.param2 or packed < 0:
+        raise RoleError("unknown scheme" if scheme != msg.param1 else "unknown leader")
+    l1, l2 = packed % 256, packed // 256
+    leaders = tuple(s for s in (l1, l2) if s != 0)
+    return Role(scheme, leaders, (msg.param4, msg.param5, msg.param6, msg.param7), msg.param3)
+
+
+def ack(command: int, result: int, reason_code: int, target_system: int, target_component: int) -> object:
+    return mav.MAVLink_command_ack_message(command, result, 0, reason_code, target_system, target_component)

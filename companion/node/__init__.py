@@ -1,0 +1,1 @@
+"""The running companion process of one helicopter."""

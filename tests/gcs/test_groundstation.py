@@ -1,0 +1,275 @@
+"""The ground station end to end: the paper's flight, live commands (issue 5)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from groundstation.analysis import read_tlog, status_series
+
+ROOT = Path(__file__).resolve().parents[2]
+GCS = [sys.executable, "-m", "groundstation.cli"]
+KEYS_PER_HELI = {"role", "formation_error", "controller_update_us", "loop_latency_us", "deadline_misses"}
+
+
+def _fly(out: Path, *extra: str, timeout: float = 900) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*GCS, "fly", "--out", str(out), "--no-progress", *extra],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _check_flight(out: Path, duration: float) -> dict:
+    summary = json.loads((out / "summary.json").read_text())
+    # Every key the issue lists.
+    assert {"scenario", "seed", "sim_to_wall", "min_distance", "helicopters"} <= set(summary)
+    assert summary["simulated_s"] == pytest.approx(duration, abs=0.02)
+    for h in summary["helicopters"].values():
+        assert set(h) >= KEYS_PER_HELI
+        assert {"before_gust", "during_gust", "after_gust"} <= set(h["formation_error"])
+        assert {"median", "p99"} <= set(h["controller_update_us"])
+    # Nobody closer than the formation's minimum separation, ever (100 Hz truth).
+    assert summary["min_distance"]["distance_m"] >= summary["min_separation_m"]
+    assert summary["lockstep_misses"] == 0
+    # The tlog is a MAVLink log pymavlink reads, with what a flight has in it.
+    log = mavutil.mavlink_connection(str(out / "flight.tlog"))
+    kinds = set()
+    n = 0
+    while (m := log.recv_match()) is not None:
+        kinds.add(m.get_type())
+        n += 1
+    assert n > 1000
+    assert {"HEARTBEAT", "LOCAL_POSITION_NED", "NAMED_VALUE_FLOAT", "COMMAND_LONG", "COMMAND_ACK"} <= kinds
+    assert (out / "trajectories.png").stat().st_size > 10_000 and (out / "errors.png").stat().st_size > 10_000
+    return summary
+
+
+def _ferr(out: Path) -> dict[int, np.ndarray]:
+    return status_series(read_tlog(out / "flight.tlog"), "ferr_m")
+
+
+def test_paper_scenario_short_flight(tmp_path):
+    """30 s of the paper's scenario in lockstep: converged before the gust at
+    20 s, holding through it. Bounds from the measured flight (docs/benchmarks.md):
+    after 15 s every follower is within 0.1 m; the gust (1 N, 7 % of the
+    weight) moves none by more than 0.3 m."""
+    out = tmp_path / "run"
+    res = _fly(out, "--duration", "30")
+    assert res.returncode == 0, res.stderr[-2000:]
+    _check_flight(out, 30.0)
+    for s, series in _ferr(out).items():
+        t, e = series[:, 0], series[:, 1]
+        assert np.nanmax(e[(t >= 15) & (t < 20)]) < 0.1, s
+        assert np.nanmax(e[t >= 20]) < 0.3, s
+    assert "closest approach" in res.stdout
+
+
+@pytest.mark.slow
+def test_paper_scenario_full_100_s(tmp_path):
+    """The whole Section V flight: 100 s, gust 20-30 s, a turn at ~45 s."""
+    out = tmp_path / "run"
+    res = _fly(out)
+    assert res.returncode == 0, res.stderr[-2000:]
+    summary = _check_flight(out, 100.0)
+    for s, h in summary["helicopters"].items():
+        fe = h["formation_error"]
+        assert fe["during_gust"]["max_m"] < 0.3, s
+        assert fe["after_gust"]["rms_m"] < 0.15, s
+        assert fe["last_m"] < 0.15, s
+
+
+def _scenario_straight_calm(tmp_path: Path) -> Path:
+    import yaml
+
+    doc = yaml.safe_load((ROOT / "configs/paper_triangle6.yaml").read_text())
+    del doc["wind"]["gust"]
+    doc["path"]["waypoints_m"] = [[0, 0, -10], [200, 0, -10]]  # straight: no corner either
+    doc["helicopter"] = str(ROOT / "configs/ikarus_eco.yaml")
+    doc["formation"] = str(ROOT / "configs/formations/triangle6.yaml")
+    path = tmp_path / "no_gust.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _status(out: Path) -> dict | None:
+    st = subprocess.run(
+        [*GCS, "status", "--json", "--flight", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    return json.loads(st.stdout) if st.returncode == 0 else None
+
+
+def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
+    """The paper's six on a straight path without the gust (both would blur
+    the result): the triangle forms, then ``reconfigure`` turns it into the
+    line over 10 s, and the line settles."""
+    out = tmp_path / "run"
+    scenario = _scenario_straight_calm(tmp_path)
+    fly = subprocess.Popen(
+        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", "--duration", "45"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        rows = None
+        while time.monotonic() < deadline:
+            rows = _status(out) if (out / "flight.json").exists() else None
+            if (
+                rows
+                and all(r.get("companion", {}).get("cstate") == 1 for r in rows.values())
+                and min(r.get("t_s", 0) for r in rows.values()) >= 6
+            ):
+                break
+            time.sleep(0.5)
+        else:
+            pytest.fail("the flight never formed")
+        assert len(rows) == 6 and all(r["mode"] == "OFFBOARD" and r["armed"] for r in rows.values())
+        rc = subprocess.run(
+            [
+                *GCS,
+                "reconfigure",
+                str(ROOT / "configs/formations/line6.yaml"),
+                "--transition",
+                "10",
+                "--flight",
+                str(out),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert rc.returncode == 0, rc.stdout + rc.stderr
+        assert rc.stdout.count("accepted") == 6
+        assert "closest pass" in rc.stdout
+        _, err = fly.communicate(timeout=600)
+        assert fly.returncode == 0, err[-2000:]
+    finally:
+        if fly.poll() is None:
+            fly.terminate()
+            fly.wait(timeout=30)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["simulated_s"] == pytest.approx(45.0, abs=0.02)
+    assert summary["min_distance"]["distance_m"] >= 2.0
+    # The change completed: every companion's desired values are the line's.
+    import math
+
+    from groundstation.formation import load_formation
+
+    line = load_formation(ROOT / "configs/formations/line6.yaml", (1, 2, 3, 4, 5, 6))
+    messages = read_tlog(out / "flight.tlog")
+    for s, role in line.roles.items():
+        if role.scheme == 0:
+            continue
+        for k, want in enumerate(role.desired):
+            got = status_series(messages, f"d{k + 1}")[s][-1, 1]
+            assert math.remainder(got - want, 2 * math.pi) == pytest.approx(0.0, abs=1e-4), (s, k)
+    # And the line holds: RMS error over the last 5 s under 0.35 m. The light
+    # turbulence (0.1 N on everyone) is amplified down the column's chain of
+    # l-alpha links: measured 0.03 m one link behind the leader, 0.23 m five
+    # links behind; a failed change leaves metres.
+    for s, series in _ferr(out).items():
+        tail = series[series[:, 0] >= 40, 1]
+        assert np.sqrt(np.mean(tail**2)) < 0.35, s
+
+
+def test_reconfigure_refuses_a_crossing_plan(tmp_path):
+    """Without a running flight, the planner still judges a plan: the line
+    abreast 4 2 1 3 6 5 would fly 5 through 2 and 3."""
+    import yaml
+
+    flight = tmp_path / "flight"
+    flight.mkdir()
+    (flight / "flight.json").write_text(
+        json.dumps(
+            {
+                "companions": {str(i): f"127.0.0.1:{45000 + i}" for i in range(1, 7)},
+                "formation": str(ROOT / "configs/formations/triangle6.yaml"),
+            }
+        )
+    )
+    a = {"scheme": "l-alpha", "l_m": 4.0, "z_m": 0.0}
+    bad = {
+        "schema": "heliform/formation/1",
+        "name": "abreast",
+        "min_separation_m": 2.0,
+        "helicopters": {
+            1: {"role": "leader"},
+            2: {**a, "leader": 1, "alpha_deg": -90},
+            3: {**a, "leader": 1, "alpha_deg": 90},
+            4: {**a, "leader": 2, "alpha_deg": -90},
+            6: {**a, "leader": 3, "alpha_deg": 90},
+            5: {**a, "leader": 6, "alpha_deg": 90},
+        },
+    }
+    path = tmp_path / "abreast.yaml"
+    path.write_text(yaml.safe_dump(bad))
+    rc = subprocess.run(
+        [*GCS, "reconfigure", str(path), "--flight", str(flight)], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert rc.returncode == 2
+    assert "below min_separation_m = 2; choose another order of the helicopters" in rc.stderr
+    assert "Traceback" not in rc.stderr
+
+
+def test_live_commands_without_a_flight_say_so(tmp_path):
+    rc = subprocess.run(
+        [*GCS, "status", "--flight", str(tmp_path / "nothing")], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert rc.returncode == 2 and "no running flight found here" in rc.stderr
+    rc = subprocess.run(
+        [
+            *GCS,
+            "assign",
+            "2",
+            "--scheme",
+            "l-alpha",
+            "--leader",
+            "2",
+            "--params",
+            "4,180,0,0",
+            "--companion",
+            "2=127.0.0.1:45999",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert rc.returncode == 2 and rc.stderr.strip() == "heliform-gcs: a helicopter cannot lead itself"
+    rc = subprocess.run(
+        [
+            *GCS,
+            "assign",
+            "2",
+            "--scheme",
+            "l-alpha",
+            "--leader",
+            "1",
+            "--params",
+            "4,180,0,0",
+            "--companion",
+            "2=127.0.0.1:45999",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert rc.returncode == 1 and "helicopter 2: no answer" in rc.stdout
+    rc = subprocess.run(
+        [*GCS, "plot", str(tmp_path / "none.tlog")], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+    assert rc.returncode == 2 and "no such file" in rc.stderr

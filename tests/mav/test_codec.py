@@ -1,0 +1,143 @@
+"""The MAVLink adapter against pymavlink itself, and addresses."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.mav.codec import Codec, mav
+from companion.mav.link import AddressError, parse_address
+
+
+def _reference(data: bytes) -> list:
+    """What a fresh pymavlink parser makes of a datagram (valid messages only)."""
+    p = mav.MAVLink(None)
+    p.robust_parsing = True
+    try:
+        msgs = p.parse_buffer(data) or []
+    except Exception:
+        return []
+    return [m for m in msgs if m.get_type() != "BAD_DATA" and not m.get_type().startswith("UNKNOWN")]
+
+
+def _messages(rng):
+    return [
+        mav.MAVLink_attitude_message(int(rng.integers(0, 2**31)), *rng.normal(size=6)),
+        mav.MAVLink_local_position_ned_message(int(rng.integers(0, 2**31)), *rng.normal(size=6) * 100),
+        mav.MAVLink_set_actuator_control_target_message(int(rng.integers(0, 2**62)), 0, 3, 1, list(rng.normal(size=8))),
+        mav.MAVLink_heartbeat_message(4, 0, int(rng.integers(0, 256)), int(rng.integers(0, 2**31)), 4, 3),
+        mav.MAVLink_command_long_message(1, 1, 400, 0, *rng.normal(size=7)),
+        mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # all zeros: a 1-byte payload
+        mav.MAVLink_odometry_message(
+            int(rng.integers(0, 2**62)),
+            1,
+            12,
+            *rng.normal(size=3),
+            list(rng.normal(size=4)),
+            *rng.normal(size=6),
+            [float("nan")] + [0.0] * 20,
+            list(rng.normal(size=21)),
+            3,
+            1,
+            100,
+        ),
+    ]
+
+
+def test_scalar_fast_encoder_is_byte_identical_to_pymavlink(rng):
+    ours, theirs = Codec(7, 1), Codec(7, 1)
+    for _ in range(200):
+        vals = (int(rng.integers(0, 2**31)), *rng.normal(size=6))
+        if rng.random() < 0.2:
+            vals = (vals[0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        for cls in (mav.MAVLink_attitude_message, mav.MAVLink_local_position_ned_message):
+            assert ours.encode_scalars(cls, *vals) == theirs.encode(cls(*vals))
+    with pytest.raises(TypeError):
+        ours.encode_scalars(mav.MAVLink_set_actuator_control_target_message, 0, 0, 1, 1, [0.0] * 8)
+
+
+def test_decoder_agrees_with_pymavlink_on_valid_and_mutated_frames(rng):
+    sender, receiver = Codec(9, 1), Codec(255, 190)
+    checked = 0
+    for _ in range(300):
+        frames = [sender.encode(m) for m in _messages(rng)]
+        for data in [*frames, b"".join(frames[:3]), frames[0] + frames[0][:5]]:
+            for mutated in (data, _mutate(data, rng), _mutate(data, rng)):
+                got = receiver.decode(mutated)
+                want = _reference(mutated)
+                assert [m.get_type() for m in got] == [m.get_type() for m in want]
+                for a, b in zip(got, want, strict=True):
+                    da, db = a.to_dict(), b.to_dict()
+                    assert da.keys() == db.keys()
+                    for k in da:
+                        va, vb = da[k], db[k]
+                        if isinstance(va, float | list):
+                            assert np.array_equal(va, vb, equal_nan=True), k
+                        else:
+                            assert va == vb, k
+                    assert (a.get_srcSystem(), a.get_srcComponent(), a.get_seq()) == (
+                        b.get_srcSystem(),
+                        b.get_srcComponent(),
+                        b.get_seq(),
+                    )
+                checked += 1
+    assert checked > 5000
+
+
+def _mutate(data: bytes, rng) -> bytes:
+    b = bytearray(data)
+    kind = rng.integers(0, 3)
+    if kind == 0:
+        b[rng.integers(0, len(b))] ^= 1 << rng.integers(0, 8)
+    elif kind == 1:
+        b = b[: rng.integers(1, len(b))]
+    else:
+        b[1] = rng.integers(0, 256)
+    return bytes(b)
+
+
+def test_rejections_are_counted_by_reason():
+    sender, receiver = Codec(9, 1), Codec(255, 190)
+    frame = sender.encode(mav.MAVLink_heartbeat_message(4, 0, 0, 0, 4, 3))
+    bad_crc = bytearray(frame)
+    bad_crc[-1] ^= 0xFF
+    receiver.decode(bytes(bad_crc))
+    receiver.decode(frame[:-4])
+    receiver.decode(b"\x00\x01junk")
+    assert receiver.decode(frame)
+    c = receiver.counters
+    assert c["bad_crc"] == 1 and c["truncated"] == 1 and c["malformed"] == 1 and c["rx_messages"] == 1
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14550"),
+        ("udpin:0.0.0.0:14561", "udpin:0.0.0.0:14561"),
+        ("udp:127.0.0.1:14550", "udpin:127.0.0.1:14550"),
+        ("127.0.0.1:5000", "udpout:127.0.0.1:5000"),
+        ("udpout:localhost:14550", "udpout:127.0.0.1:14550"),
+    ],
+)
+def test_addresses_in_mavproxy_form(text, expected):
+    assert str(parse_address(text)) == expected
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("tcp:127.0.0.1:5760", "'tcp:127.0.0.1:5760': only UDP is supported (udpin:, udpout:, udp:)"),
+        ("udpout:127.0.0.1:0", "'udpout:127.0.0.1:0': port 0 is outside 1..65535"),
+        ("udpout:127.0.0.1:http", "'udpout:127.0.0.1:http': port 'http' is not a number"),
+        (
+            "udpout:no-such-host.invalid:14550",
+            "'udpout:no-such-host.invalid:14550': cannot resolve host 'no-such-host.invalid'",
+        ),
+        ("14550", "'14550': expected HOST:PORT after the scheme (e.g. udpout:127.0.0.1:14550)"),
+        ("", "empty address; expected e.g. udpout:127.0.0.1:14550"),
+    ],
+)
+def test_bad_addresses_say_what_is_wrong(text, message):
+    with pytest.raises(AddressError) as info:
+        parse_address(text)
+    assert str(info.value) == message

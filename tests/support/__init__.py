@@ -1,0 +1,1 @@
+"""Helpers shared by the tests: flights, the lossy relay, a MAVLink client."""
