@@ -34,7 +34,7 @@ def numba_cache():
     companion processes would otherwise compile the same kernels at once on
     two cores, for minutes, and flight tests would time out."""
     from companion.config.scenario import load_scenario
-    from companion.node.process import warm_up
+    from companion.core.warmup import warm_up
 
     sc = load_scenario()
     warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ def njit_inline(fn: Callable[..., Any]) -> Callable[..., Any]:
     for passing a dozen array arguments per node."""
     if not HAVE_NUMBA:
         return fn
+    cache_dir()
     return numba.njit(cache=True, error_model="numpy", fastmath=FASTMATH, inline="always")(fn)
 
 
@@ -42,53 +44,90 @@ def njit_exact(fn: Callable[..., Any]) -> Callable[..., Any]:
     flags per instruction when it inlines the call."""
     if not HAVE_NUMBA:
         return fn
+    cache_dir()
     return numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(fn)
 
 
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``fn`` with numba (cached on disk) or return it unchanged.
 
-    ``cache=True`` writes the machine code next to the module (or into
-    ``NUMBA_CACHE_DIR``), so only the first run on a machine compiles.
+    ``cache=True`` writes the machine code into :func:`cache_dir`, so only
+    the first run on a machine compiles.
     ``error_model='numpy'`` makes a division by zero give inf/nan instead of
     raising, exactly like the numpy fallback; the callers test finiteness.
     """
     if not HAVE_NUMBA:
         return fn
+    cache_dir()
     return numba.njit(cache=True, error_model="numpy", fastmath=FASTMATH)(fn)
 
 
-def invalidate_stale_cache(*package_dirs: Path) -> None:
-    """Drop numba's cached machine code when the core's source changed.
+def _writable(path: Path) -> bool:
+    """Whether ``path`` can be created or written: the nearest existing
+    ancestor must be a writable directory."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return p.is_dir() and os.access(p, os.W_OK | os.X_OK)
+    return False
 
-    numba keys a cached kernel on its own file only; a kernel that inlines a
-    function from another module of the core would otherwise keep running the
-    old code after that module changed. A hash of every source file of the
-    core, kept beside the cache, catches that.
-    """
-    if not HAVE_NUMBA:
-        return
-    core = Path(__file__).resolve().parent
+
+def default_cache_root() -> Path:
+    """Where numba's cache goes unless ``NUMBA_CACHE_DIR`` says otherwise:
+    the per-user cache directory (``$XDG_CACHE_HOME/heliform`` or
+    ``~/.cache/heliform``), or, for a service user whose home is not
+    writable, a per-user folder in the temporary directory. Never beside
+    the sources: an installed package is often read-only, and numba then
+    refuses to compile at all ("no locator available")."""
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    home = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    candidate = home / "heliform"
+    if _writable(candidate):
+        return candidate
+    uid = os.getuid() if hasattr(os, "getuid") else os.getpid()
+    return Path(tempfile.gettempdir()) / f"heliform-{uid}"
+
+
+def sources_digest() -> str:
+    """A hash of every source file of the core. numba keys a cached kernel
+    on its own file only; a kernel that inlines a function from another
+    module would otherwise keep running the old code after that module
+    changed. The cache lives in a folder named by this hash, so a changed
+    core never meets an old cache and nothing has to be deleted."""
     digest = hashlib.sha256()
-    for src in sorted(core.glob("*.py")):
-        digest.update(src.name.encode())
+    core = Path(__file__).resolve().parent
+    for src in sorted(core.rglob("*.py")):
+        digest.update(src.relative_to(core).as_posix().encode())
         digest.update(src.read_bytes())
-    stamp = digest.hexdigest()
-    for d in (core, *package_dirs):
-        cache = Path(d) / "__pycache__"
-        mark = cache / "heliform-core.sha256"
-        try:
-            if mark.read_text() == stamp:
-                continue
-        except OSError:
-            pass
-        try:
-            cache.mkdir(exist_ok=True)
-            for f in list(cache.glob("*.nbi")) + list(cache.glob("*.nbc")):
-                f.unlink(missing_ok=True)
-            mark.write_text(stamp)
-        except OSError:  # a read-only install: numba then caches elsewhere or not at all
-            pass
+    return digest.hexdigest()[:16]
+
+
+_CACHE_DIR: Path | None = None
+
+
+def cache_dir() -> Path:
+    """The folder the kernels are cached in (created lazily by numba):
+    ``NUMBA_CACHE_DIR`` or :func:`default_cache_root`, then a folder per
+    version of the core's sources. Set on numba's configuration the first
+    time a kernel is declared, so every program (command-line entry points,
+    tests, a user's script) caches in the same writable place."""
+    global _CACHE_DIR
+    if _CACHE_DIR is None:
+        env = os.environ.get("NUMBA_CACHE_DIR", "")
+        root = Path(env) if env else default_cache_root()
+        _CACHE_DIR = root / f"heliform-{sources_digest()}"
+        if HAVE_NUMBA:
+            numba.config.CACHE_DIR = str(_CACHE_DIR)
+    return _CACHE_DIR
+
+
+def cache_is_warm() -> bool:
+    """Whether this version of the kernels has been compiled and cached
+    (its folder holds numba index files): a cold cache means a compile of
+    about a minute before the first update."""
+    if not HAVE_NUMBA:
+        return True
+    d = cache_dir()
+    return d.is_dir() and any(d.rglob("*.nbi"))
 
 
 def backend() -> str:

@@ -31,11 +31,11 @@ import numpy as np
 
 from companion.config.scenario import Scenario
 from companion.core.design import make_controller
-from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
+from companion.core.formation import L_L, TRACK, error_into, formation_output
 from companion.core.path import VirtualLeader
 from companion.core.prediction import constant_velocity_forecast
-from companion.core.state import NX
 from companion.core.target import FormationTarget
+from companion.core.warmup import warm_up
 from companion.mav.actuators import input_to_controls
 from companion.mav.codec import Codec, mav
 from companion.mav.link import Address, udp_socket
@@ -90,27 +90,6 @@ def _float32(v: float) -> float:
 
 
 FLOAT32_MAX = 3.4028234663852886e38
-
-
-def warm_up(params, config, period: float) -> float:
-    """One update of each scheme on a throwaway controller, so that the
-    first real update does not pay numba's cache load (0.1-0.4 s, which
-    left the group without this helicopter's state and its followers
-    holding at the start) or, on a cold cache, the compilation. Returns
-    the seconds it took."""
-    t0 = time.perf_counter()
-    x = np.zeros(NX)
-    x[2] = -10.0
-    for scheme, desired, n_leaders in (
-        (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
-        (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
-        (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
-    ):
-        ctrl = make_controller(params, config, scheme, np.array(desired), 4.0)
-        nodes = np.repeat(x[None, None, :], ctrl.ocp.n_steps + 1, axis=1).repeat(n_leaders, axis=0)
-        nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
-        ctrl.update(0.0, x, nodes, period, leader_rates=np.zeros_like(nodes))
-    return time.perf_counter() - t0
 
 
 @dataclass
