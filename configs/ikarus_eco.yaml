@@ -2,7 +2,7 @@
 # companion and the nominal plant of the simulator.
 #
 # The paper cites its parameters to a reference ([22]) that is not
-# reproduced, and no public source with them was found (shared/PAPER_NOTES.md).
+# reproduced, and no public source with them was found.
 # These are documented estimates for a ~1.4 kg electric helicopter of the
 # ECO's class (rotor diameter ~1 m), scaled from the X-Cell 60 model of
 # Gavrilets, Mettler & Feron (2001) by mass and rotor size. docs/model.md
@@ -11,7 +11,7 @@ schema: heliform/heli-params/1
 name: Ikarus ECO (estimate)
 
 # All-up mass with flight battery; Ikarus ECO 8/Piccolo-class electric
-# helicopters weigh 1.3-1.5 kg (PAPER_NOTES: scaled estimate).
+# helicopters weigh 1.3-1.5 kg (a scaled estimate).
 mass_kg: 1.4
 gravity_mps2: 9.81
 
@@ -21,8 +21,8 @@ gravity_mps2: 9.81
 inertia_kgm2: {xx: 0.0095, yy: 0.018, zz: 0.015, xy: 0.0, xz: 0.0, yz: 0.0}
 
 # l_r of Eq. (6): moment arm of the main-rotor thrust in pitch; the hub of
-# a trimmed model helicopter sits a few centimetres from the CG (<= 0.1 m,
-# PAPER_NOTES); 0.03 m.
+# a trimmed model helicopter sits a few centimetres from the CG (<= 0.1 m);
+# 0.03 m.
 main_rotor_offset_m: 0.03
 
 # l_t of Eq. (6): CG to tail-rotor hub, ~0.5 m on a 1 m rotor helicopter.
@@ -30,7 +30,7 @@ tail_arm_m: 0.5
 
 # k_m of Eq. (6): main-rotor reaction torque per newton of thrust [m]
 # (torque = k_m T_M). 0.03 m gives a hover tail thrust of ~0.8 N, the
-# magnitude PAPER_NOTES derives for this class.
+# magnitude expected for this class.
 torque_coeff_m: 0.03
 
 # Linear body drag f_dB = -C v_B [N s/m]: fuselage drag 0.5 rho Cd A v^2 with
