@@ -18,7 +18,6 @@ import re
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -192,24 +191,34 @@ def targets_of(out: Path, deadline: float) -> dict[str, tuple[str, int]]:
     raise TimeoutError("the flight's ports did not appear")
 
 
-def fuzz(targets: dict, corpus: list[bytes], stop: threading.Event, sent: Counter, rate_hz: float = 4000) -> None:
+def fuzz(
+    targets: dict, corpus: list[bytes], per_port: int, log: Path, head: int, record: int, by_step: int, sent: Counter
+) -> None:
+    """Send exactly ``per_port`` datagrams to every target, paced by the
+    flight's progress (the state log's records), not by the wall clock: all
+    of them are sent by step ``by_step`` however busy the machine is, so the
+    counts below are the same on a quiet and on a loaded machine."""
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.setblocking(False)
     names = sorted(targets)
+    total = per_port * len(names)
+    per_step = -(-total // by_step)
     k = 0
-    period = 1.0 / rate_hz
-    while not stop.is_set():
-        name = names[k % len(names)]
-        try:
-            s.sendto(corpus[(k // len(names)) % len(corpus)], targets[name])
-            sent[name] += 1
-        except OSError:
-            sent["send_errors"] += 1
-        k += 1
+    while k < total:
+        steps = max(log.stat().st_size - head, 0) // record if log.exists() else 0
+        allowed = min(total, (steps + 1) * per_step)
+        while k < allowed:
+            name = names[k % len(names)]
+            try:
+                s.sendto(corpus[(k // len(names)) % len(corpus)], targets[name])
+                sent[name] += 1
+            except OSError:
+                sent["send_errors"] += 1
+            k += 1
         with contextlib.suppress(OSError):  # what the targets answer (telemetry, ACKs): read and dropped
             while s.recv(65535):
                 pass
-        time.sleep(period)
+        time.sleep(0.002)
     s.close()
 
 
@@ -224,28 +233,24 @@ def test_invalid_frames_at_every_port_change_nothing(tmp_path):
     assert p.returncode == 0, out_clean
     # Fuzz from start-up until 60 % of the flight is logged, well before any
     # process ends, so that every datagram sent reaches a live process and
-    # can be accounted for.
-    stop_at = 0.6 * (clean / "states.bin").stat().st_size
+    # can be accounted for: 800 per port, ~5,600 in all.
+    _, records = read_state_log(clean / "states.bin")
+    record = 8 * records.shape[1]
+    head = (clean / "states.bin").stat().st_size - records.size * 8  # magic and header line
+    per_port = 800
 
     p = fly(hostile)
-    stop, sent = threading.Event(), Counter()
+    sent = Counter()
     try:
-        targets = targets_of(hostile, time.monotonic() + 60)
+        targets = targets_of(hostile, time.monotonic() + 300)
         assert len(targets) == 7  # 2 vehicles, 2 x 2 companion sockets, the ground station
-        th = threading.Thread(target=fuzz, args=(targets, corpus, stop, sent), daemon=True)
-        th.start()
-        log, end = hostile / "states.bin", time.monotonic() + 120
-        while time.monotonic() < end and not (log.exists() and log.stat().st_size >= stop_at):
-            time.sleep(0.02)
-        stop.set()
-        th.join()
-        out_hostile, _ = p.communicate(timeout=300)
+        fuzz(targets, corpus, per_port, hostile / "states.bin", head, record, int(0.6 * len(records)), sent)
+        out_hostile, _ = p.communicate(timeout=600)
     finally:
-        stop.set()
         if p.poll() is None:
             p.kill()
     assert p.returncode == 0, out_hostile
-    assert all(sent[name] > 200 for name in targets), sent  # every port was hit
+    assert all(sent[name] == per_port for name in targets), sent  # every port got all of them
 
     # Nothing changed: the truth states, step for step, bit for bit.
     (_, a), (_, b) = read_state_log(clean / "states.bin"), read_state_log(hostile / "states.bin")
