@@ -63,12 +63,16 @@ def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def _writable(path: Path) -> bool:
-    """Whether ``path`` can be created or written: the nearest existing
-    ancestor must be a writable directory."""
-    for p in (path, *path.parents):
-        if p.exists():
-            return p.is_dir() and os.access(p, os.W_OK | os.X_OK)
-    return False
+    """Whether ``path`` is (or can be made) a folder we can write in: tried,
+    not inferred from permission bits, which do not tell for root, for a
+    read-only mount or for /proc."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError:
+        return False
+    return True
 
 
 def default_cache_root() -> Path:
