@@ -184,31 +184,37 @@ class Codec:
             return self._decode_stream(datagram)
         out = []
         for a, b in frames:
-            frame = datagram[a:b]
-            m = None
-            if frame[0] == 0xFD and frame[2] & ~1 == 0:
-                plan = _FAST_DECODE.get(frame[7] | frame[8] << 8 | frame[9] << 16)
-                if plan is not None:
-                    m = self._decode_fast(frame, plan)
-                    if m is None:
-                        continue
-            if m is None:
-                try:
-                    m = self._rx.decode(bytearray(frame))
-                except mavlink2.MAVError as exc:
-                    self._count_reason(str(exc))
-                    continue
-                except Exception:
-                    self.counters["malformed"] += 1
-                    continue
-                if isinstance(m, mavlink2.MAVLink_unknown):
-                    self.counters["unknown_id"] += 1
-                    continue
-            if self.signing is not None and not self._admit(m, frame):
-                continue
-            self.counters["rx_messages"] += 1
-            out.append(m)
+            m = self.decode_frame(datagram[a:b])
+            if m is not None:
+                out.append(m)
         return out
+
+    def decode_frame(self, frame: bytes) -> Any | None:
+        """One whole frame (its length fields agree with its size): the
+        message, or None with the reason counted."""
+        m = None
+        if frame[0] == 0xFD and frame[2] & ~1 == 0:
+            plan = _FAST_DECODE.get(frame[7] | frame[8] << 8 | frame[9] << 16)
+            if plan is not None:
+                m = self._decode_fast(frame, plan)
+                if m is None:
+                    return None
+        if m is None:
+            try:
+                m = self._rx.decode(bytearray(frame))
+            except mavlink2.MAVError as exc:
+                self._count_reason(str(exc))
+                return None
+            except Exception:
+                self.counters["malformed"] += 1
+                return None
+            if isinstance(m, mavlink2.MAVLink_unknown):
+                self.counters["unknown_id"] += 1
+                return None
+        if self.signing is not None and not self._admit(m, frame):
+            return None
+        self.counters["rx_messages"] += 1
+        return m
 
     def _decode_stream(self, datagram: bytes) -> list[Any]:
         """A datagram that is not a whole number of frames: its valid frames,
@@ -306,3 +312,68 @@ class Codec:
             self.counters["unknown_id"] += 1
         else:
             self.counters["malformed"] += 1
+
+
+class StreamDecoder:
+    """Frames out of a byte stream (serial, TCP), where a frame may arrive
+    in pieces and several in one read.
+
+    Bytes are kept until a whole frame (by its length fields) is there; it
+    is then decoded by the codec like a datagram's frame. A start marker
+    whose frame fails its CRC was not a frame start (noise on a serial
+    line, or a payload byte after lost bytes): the search resumes one byte
+    later, so one corrupt frame costs that frame, not the stream. Only a
+    frame whose CRC held but which the signing policy refused is skipped
+    whole. Bytes
+    skipped on the way are counted (``stream_skipped_bytes``).
+    """
+
+    MAX_BUFFER = 1 << 16
+
+    def __init__(self, codec: Codec) -> None:
+        self.codec = codec
+        self._buf = bytearray()
+
+    def feed(self, data: bytes) -> list[Any]:
+        buf = self._buf
+        buf += data
+        c = self.codec.counters
+        out = []
+        pos = 0
+        n = len(buf)
+        while pos < n:
+            fd, fe = buf.find(0xFD, pos), buf.find(0xFE, pos)
+            starts = [s for s in (fd, fe) if s >= 0]
+            if not starts:
+                c["stream_skipped_bytes"] += n - pos
+                pos = n
+                break
+            start = min(starts)
+            c["stream_skipped_bytes"] += start - pos
+            pos = start
+            if buf[start] == 0xFD:
+                if start + 10 > n:
+                    break
+                end = start + buf[start + 1] + 12 + (13 if buf[start + 2] & 1 else 0)
+            else:
+                if start + 6 > n:
+                    break
+                end = start + buf[start + 1] + 8
+            if end > n:
+                break
+            policy = c["bad_signature"] + c["replay"] + c["unsigned_rejected"]
+            m = self.codec.decode_frame(bytes(buf[start:end]))
+            if m is None and c["bad_signature"] + c["replay"] + c["unsigned_rejected"] == policy:
+                # Not a frame we could check (bad CRC, an unknown id whose CRC
+                # cannot be checked, bad flags): the marker was noise or a
+                # payload byte; look for the next marker inside it.
+                pos = start + 1
+                continue
+            if m is not None:
+                out.append(m)
+            pos = end
+        del buf[:pos]
+        if len(buf) > self.MAX_BUFFER:  # cannot happen with valid lengths (<= 280 bytes); a guard
+            c["stream_skipped_bytes"] += len(buf)
+            buf.clear()
+        return out

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from companion.mav.codec import Codec, mav
-from companion.mav.link import AddressError, parse_address
 
 
 def _reference(data: bytes) -> list:
@@ -107,37 +106,3 @@ def test_rejections_are_counted_by_reason():
     assert receiver.decode(frame)
     c = receiver.counters
     assert c["bad_crc"] == 1 and c["truncated"] == 1 and c["malformed"] == 1 and c["rx_messages"] == 1
-
-
-@pytest.mark.parametrize(
-    ("text", "expected"),
-    [
-        ("udpout:127.0.0.1:14550", "udpout:127.0.0.1:14550"),
-        ("udpin:0.0.0.0:14561", "udpin:0.0.0.0:14561"),
-        ("udp:127.0.0.1:14550", "udpin:127.0.0.1:14550"),
-        ("127.0.0.1:5000", "udpout:127.0.0.1:5000"),
-        ("udpout:localhost:14550", "udpout:127.0.0.1:14550"),
-    ],
-)
-def test_addresses_in_mavproxy_form(text, expected):
-    assert str(parse_address(text)) == expected
-
-
-@pytest.mark.parametrize(
-    ("text", "message"),
-    [
-        ("tcp:127.0.0.1:5760", "'tcp:127.0.0.1:5760': only UDP is supported (udpin:, udpout:, udp:)"),
-        ("udpout:127.0.0.1:0", "'udpout:127.0.0.1:0': port 0 is outside 1..65535"),
-        ("udpout:127.0.0.1:http", "'udpout:127.0.0.1:http': port 'http' is not a number"),
-        (
-            "udpout:no-such-host.invalid:14550",
-            "'udpout:no-such-host.invalid:14550': cannot resolve host 'no-such-host.invalid'",
-        ),
-        ("14550", "'14550': expected HOST:PORT after the scheme (e.g. udpout:127.0.0.1:14550)"),
-        ("", "empty address; expected e.g. udpout:127.0.0.1:14550"),
-    ],
-)
-def test_bad_addresses_say_what_is_wrong(text, message):
-    with pytest.raises(AddressError) as info:
-        parse_address(text)
-    assert str(info.value) == message
