@@ -44,6 +44,22 @@ ROLE_COMMAND = mav.MAV_CMD_USER_1  # 31010
 COMPANION_COMPID = mav.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 GCS_SYSID = 255
 
+# Default ports on one host: vehicle N (an autopilot's SITL) listens on
+# VEHICLE_BASE_PORT + N, companion N's formation network on
+# VEHICLE_BASE_PORT + COMPANION_PORT_OFFSET + N (14700 + N by default),
+# and the user's ground station (QGroundControl, MAVProxy) on 14550.
+VEHICLE_BASE_PORT = 14560
+COMPANION_PORT_OFFSET = 140
+GCS_PORT = 14550
+
+
+def vehicle_port(sysid: int, base: int = VEHICLE_BASE_PORT) -> int:
+    return base + sysid
+
+
+def companion_port(sysid: int, base: int = VEHICLE_BASE_PORT) -> int:
+    return base + COMPANION_PORT_OFFSET + sysid
+
 # Reason codes in COMMAND_ACK.result_param2 when a role is refused.
 REASONS = {
     1: "unknown scheme",
