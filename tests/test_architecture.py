@@ -50,7 +50,7 @@ EXCEPTIONS = {("groundstation/flight.py", "sim")}
 THIRD_PARTY = {
     "core": {"numpy", "numba"},
     "config": {"numpy", "yaml"},
-    "mav": {"numpy", "pymavlink", "fastcrc"},
+    "mav": {"numpy", "pymavlink", "fastcrc", "serial"},
     "node": {"numpy", "pymavlink"},
     "sim": {"numpy", "pymavlink"},
     "gcs": {"numpy", "pymavlink", "matplotlib"},
