@@ -11,6 +11,7 @@ Vehicle N listens on 127.0.0.1:(14560 + N) for its companion and anyone else.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import signal
@@ -117,9 +118,22 @@ def _main(argv: list[str] | None = None) -> int:
             state_log=args.state_log,
             signing=signing_from_args(args),
         )
-        sim = Simulator(scenario, options)
     except (ConfigError, AddressError, ValueError) as exc:
         print(f"heliform-sitl: {exc}", file=sys.stderr)
+        return 2
+    try:
+        sim = Simulator(scenario, options)  # closes what it opened if it fails
+    except AddressError as exc:
+        first, last = (args.base_port + s for s in (min(scenario.sysids), max(scenario.sysids)))
+        cause = getattr(exc.__context__, "errno", None)  # the bind's OSError
+        if cause == errno.EADDRINUSE:
+            hint = f"is another SITL using {first}..{last}? --base-port chooses another block"
+        else:
+            hint = f"is {args.bind} an address of this host? --bind chooses another"
+        print(f"heliform-sitl: {exc} ({hint})", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the state log's file
+        print(f"heliform-sitl: cannot write the state log {args.state_log}: {exc.strerror or exc}", file=sys.stderr)
         return 2
 
     def _stop(signum, frame):

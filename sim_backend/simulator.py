@@ -7,8 +7,10 @@ One process, one thread, one loop (``Simulator.run``); per step it
    (armed, OFFBOARD) has sent its command for step t, or the wait times out
    (a counted miss, the last command held); in **real time** until the
    wall-clock end of the period (zero-order hold, deadline misses counted),
-3. applies the inputs (failsafe logic included) and integrates every plant
-   over the control period with its own RK4 substeps and its wind.
+3. steps the ``World`` (``world.py``) over the control period: the
+   autopilots' modes and failsafe, every truth plant with its own RK4
+   substeps, the ground, the wind. This module only adapts the world to
+   MAVLink over UDP and keeps the clock (lockstep or real time).
 
 Vehicle i listens on ``BIND:(base_port + sysid)``; ``--out`` endpoints get
 every vehicle's telemetry from that vehicle's own socket, so a ground station
@@ -26,15 +28,12 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-import numpy as np
-
 from companion.config.scenario import Scenario
 from companion.config.statelog import StateLog
-from companion.core.params import HeliParams
 from companion.mav.link import Address, udp_socket
 from companion.mav.signing import Signing
-from sim_backend.vehicle import OFFBOARD, SimVehicle, VehicleOptions
-from sim_backend.wind import Wind
+from sim_backend.vehicle import SimVehicle, VehicleOptions
+from sim_backend.world import OFFBOARD, World
 
 MAX_DATAGRAMS_PER_PUMP = 256  # per socket: a flood cannot stall a step
 
@@ -61,78 +60,51 @@ class SimOptions:
             raise ValueError(f"base port {self.base_port} leaves no room for the vehicles' ports")
 
 
-def draw_truth(nominal: HeliParams, pct: float, rng: np.random.Generator) -> HeliParams:
-    """A helicopter's truth parameters: mass, inertia tensor and drag each
-    scaled by a factor drawn from U(1 - pct/100, 1 + pct/100)."""
-    if pct <= 0:
-        return nominal
-    a = pct / 100.0
-    m, i, c = rng.uniform(1 - a, 1 + a, 3)
-    drag = tuple(c * v for v in nominal.drag_nspm)
-    return nominal.perturbed(m, i, drag_nspm=drag)
-
-
 class Simulator:
-    """Build the vehicles of a scenario and fly them (``run``)."""
+    """The scenario's world, its vehicles on UDP, and the loop that flies them (``run``)."""
 
     def __init__(self, scenario: Scenario, options: SimOptions | None = None) -> None:
         self.scenario = scenario
         self.options = options or SimOptions()
         opts = self.options
-        seed = scenario.seed if opts.seed is None else opts.seed
-        params_seq, wind_seq = np.random.SeedSequence(seed).spawn(2)
-        params_rng = np.random.default_rng(params_seq)
-        self.dt = 1.0 / scenario.control_rate_hz
-        self.t = 0.0
-        self.step_index = 0
-        self.counters: Counter[str] = Counter()
+        # Everything ``close`` releases exists before anything can fail.
         self.vehicles: list[SimVehicle] = []
         self._selector = selectors.DefaultSelector()
-        vopts_common = {
-            "home": scenario.home,
-            "ground_down_m": scenario.ground_down_m,
-            "wall_epoch_us": int(time.time() * 1e6),
-        }
+        self.log: StateLog | None = None
+        self.world = World.from_scenario(scenario, opts.seed, opts.failsafe_timeout_s, opts.max_plant_step_s)
+        seed = self.world.seed
+        self.dt = 1.0 / scenario.control_rate_hz
+        self.counters: Counter[str] = Counter()
+        vopts = VehicleOptions(home=scenario.home, wall_epoch_us=int(time.time() * 1e6), signing=opts.signing)
         try:
-            for spec in scenario.vehicles:
-                pct = (
-                    scenario.uncertainty_leader_pct
-                    if spec.sysid == scenario.group_leader
-                    else scenario.uncertainty_followers_pct
-                )
-                truth = draw_truth(scenario.params, pct, params_rng)
+            for i, spec in enumerate(scenario.vehicles):
                 sock = udp_socket((opts.bind_host, opts.base_port + spec.sysid))
-                vopts = VehicleOptions(failsafe_timeout_s=opts.failsafe_timeout_s, signing=opts.signing, **vopts_common)
-                v = SimVehicle(
-                    spec.sysid,
-                    truth,
-                    scenario.params,
-                    spec.initial_state(scenario.params),
-                    spec.start == "air",
-                    sock,
-                    list(opts.outs),
-                    vopts,
-                )
+                try:
+                    v = SimVehicle(spec.sysid, self.world, i, sock, list(opts.outs), vopts)
+                except BaseException:
+                    sock.close()
+                    raise
                 self.vehicles.append(v)
                 self._selector.register(sock, selectors.EVENT_READ, v)
-        except Exception:
+            if opts.state_log:
+                header = {"seed": seed, "dt": self.dt, "scenario": scenario.name}
+                self.log = StateLog(opts.state_log, scenario.sysids, header)
+        except BaseException:
             self.close()
             raise
-        sysids = scenario.sysids
-        gust_on = (
-            [s in scenario.targets(scenario.gust.targets) for s in sysids] if scenario.gust else [False] * len(sysids)
-        )
-        turb_on = [s in scenario.targets(scenario.turbulence.targets) for s in sysids]
-        self.wind = Wind(
-            len(sysids), scenario.gust, gust_on, scenario.turbulence, turb_on, np.random.default_rng(wind_seq)
-        )
-        self.log = None
-        if opts.state_log:
-            self.log = StateLog(opts.state_log, sysids, {"seed": seed, "dt": self.dt, "scenario": scenario.name})
         self._stop = threading.Event()
         self._gate_open = not (opts.start_gate and opts.clock == "lockstep")
         self.wall_start = time.monotonic()
         self.wall_flying = 0.0  # wall seconds spent after the start gate opened
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s] (the world's)."""
+        return self.world.t
+
+    @property
+    def step_index(self) -> int:
+        return self.world.steps
 
     # ------------------------------------------------------------ receiving
 
@@ -158,15 +130,11 @@ class Simulator:
     # ------------------------------------------------------------ stepping
 
     def _physics(self) -> None:
-        forces = self.wind.forces()
-        for i, v in enumerate(self.vehicles):
-            v.control(self.t, self.dt)
-            v.step(self.dt, forces[i])
-        self.wind.advance(self.dt)
-        self.step_index += 1
-        self.t = self.step_index * self.dt
+        world = self.world
+        world.step(None, self.dt)  # the commands reached the world as they arrived
         if self.log is not None:
-            self.log.write(self.t, [(v.plant.x, v.applied) for v in self.vehicles])
+            states = world.states
+            self.log.write(world.t, [(states[i], ap.applied) for i, ap in enumerate(world.autopilots)])
 
     def _lockstep_step(self) -> None:
         t_us = round(self.t * 1e6)
@@ -250,6 +218,7 @@ class Simulator:
         per_vehicle = {}
         for v in self.vehicles:
             c = Counter(v.counters)
+            c.update(v.autopilot.counters)
             c.update(v.codec.counters)
             per_vehicle[v.sysid] = dict(c)
         return {

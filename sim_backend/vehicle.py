@@ -1,17 +1,13 @@
 """One simulated helicopter as a MAVLink vehicle: what it sends and accepts.
 
-The vehicle is the "autopilot plus physics" of one Ikarus ECO: system id N,
-component 1 (``MAV_COMP_ID_AUTOPILOT1``), its own UDP socket. Wire types are
-translated to domain values here and nowhere else (docs/sitl.md lists every
-message, rate and unit; docs/actuators.md the actuator mapping).
-
-Modes (HEARTBEAT custom_mode, set with MAV_CMD_DO_SET_MODE):
-
-* ``STANDBY`` (0): disarmed, rotors off;
-* ``HOVER_HOLD`` (1): the built-in position hold (``hoverhold.py``); the
-  failsafe, and where an air start begins;
-* ``OFFBOARD`` (2): the companion's SET_ACTUATOR_CONTROL_TARGET drives the rotors;
-* ``LAND`` (3): hover-hold descending at 0.5 m/s, disarming on the ground.
+The vehicle is the MAVLink face of one helicopter of the ``World`` (its
+truth, modes and failsafe live there): system id N, component 1
+(``MAV_COMP_ID_AUTOPILOT1``), its own UDP socket. Wire types are translated
+to the world's domain values here and nowhere else (docs/sitl.md lists
+every message, rate and unit; docs/actuators.md the actuator mapping).
+HEARTBEAT's custom_mode is the world's flight mode (``world.py``):
+``STANDBY`` 0, ``HOVER_HOLD`` 1, ``OFFBOARD`` 2, ``LAND`` 3, set with
+MAV_CMD_DO_SET_MODE.
 """
 
 from __future__ import annotations
@@ -19,23 +15,20 @@ from __future__ import annotations
 import math
 import socket
 import traceback
-from collections import Counter, deque
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.core.params import HeliParams
 from companion.mav.actuators import controls_to_input, input_to_controls
 from companion.mav.codec import REJECTIONS, Codec, mav
 from companion.mav.link import Address
 from companion.mav.protocol import euler_to_quaternion, state_to_odometry
 from companion.mav.signing import Signing
-from sim_backend.hoverhold import HoverHold
-from sim_backend.plant import Plant
+from sim_backend.world import HOVER_HOLD, LAND, MODE_NAMES, OFFBOARD, STANDBY, Autopilot, World
 
-STANDBY, HOVER_HOLD, OFFBOARD, LAND = 0, 1, 2, 3
-MODE_NAMES = {STANDBY: "STANDBY", HOVER_HOLD: "HOVER_HOLD", OFFBOARD: "OFFBOARD", LAND: "LAND"}
-LAND_SPEED_MPS = 0.5
+__all__ = ["HOVER_HOLD", "LAND", "MODE_NAMES", "OFFBOARD", "STANDBY", "SimVehicle", "VehicleOptions"]
+SEVERITY = {"info": mav.MAV_SEVERITY_INFO, "notice": mav.MAV_SEVERITY_NOTICE, "warning": mav.MAV_SEVERITY_WARNING}
 FORCE_DISARM = 21196  # MAVLink's magic number for a forced disarm
 PEER_TIMEOUT_S = 10.0  # a peer not heard for this long gets no more telemetry
 MAX_PEERS = 8
@@ -131,33 +124,28 @@ MAX_STAMP_AHEAD_S = 1.0
 
 @dataclass
 class VehicleOptions:
-    failsafe_timeout_s: float = 0.3
     home: tuple[float, float, float] = (53.5232, -113.5263, 668.0)
-    ground_down_m: float = 0.0
     wall_epoch_us: int = 0  # SYSTEM_TIME's Unix time at simulated t = 0
     signing: Signing | None = None  # MAVLink 2 signing (docs/security.md)
 
 
 class SimVehicle:
-    """One helicopter: plant, autopilot modes, and its MAVLink endpoint."""
+    """Helicopter ``index`` of a world as a MAVLink endpoint (its own socket)."""
 
     def __init__(
         self,
         sysid: int,
-        truth: HeliParams,
-        nominal: HeliParams,
-        x0: np.ndarray,
-        airborne: bool,
+        world: World,
+        index: int,
         sock: socket.socket,
         outs: list[Address],
         options: VehicleOptions,
     ) -> None:
         self.sysid = sysid
-        self.truth = truth
-        self.nominal = nominal
+        self.world = world
+        self.index = index
+        self.nominal = world.airframes[index].nominal
         self.options = options
-        self.plant = Plant(truth, x0, options.ground_down_m)
-        self.hoverhold = HoverHold(nominal)
         self.codec = Codec(sysid, mav.MAV_COMP_ID_AUTOPILOT1, options.signing)
         self.sock = sock
         self.outs = list(outs)
@@ -166,64 +154,51 @@ class SimVehicle:
         self.peer_streams = Streams(dict(PEER_RATES))
         self.out_streams = Streams(dict(OUT_RATES))
         self.counters: Counter[str] = Counter()
-        self.armed = airborne
-        self.mode = HOVER_HOLD if airborne else STANDBY
-        self.failsafe = False
-        self.hold = np.array([x0[0], x0[1], x0[2], x0[8]], dtype=float)
-        self.command = nominal.hover_input.copy()
         self.command_stamp_us = -1
-        self.command_rx_t = -math.inf
-        self.applied = np.zeros(4) if not airborne else nominal.hover_input.copy()
-        self.texts: deque[tuple[int, str]] = deque(maxlen=32)
-        self.t = 0.0
 
-    # ------------------------------------------------------------ physics
+    # ------------------------------------------------------------ the world's view
 
-    def control(self, t: float, dt: float) -> np.ndarray:
-        """The input this step, after the failsafe logic."""
-        if self.armed and self.mode == OFFBOARD and t - self.command_rx_t > self.options.failsafe_timeout_s + 1e-9:
-            self.failsafe = True
-            self._enter(HOVER_HOLD)
-            self.counters["failsafe_entries"] += 1
-            self.text(
-                mav.MAV_SEVERITY_WARNING, f"failsafe: no commands for {self.options.failsafe_timeout_s:g} s, hover-hold"
-            )
-        if not self.armed:
-            u = np.zeros(4)
-        elif self.mode == OFFBOARD:
-            u = self.command
-        else:
-            if self.mode == LAND:
-                self.hold[2] = min(self.hold[2] + LAND_SPEED_MPS * dt, self.options.ground_down_m + 0.5)
-            u = self.hoverhold.command(self.plant.x, self.hold, dt)
-        self.applied = np.asarray(u, dtype=float)
-        return self.applied
+    @property
+    def autopilot(self) -> Autopilot:
+        return self.world.autopilots[self.index]
 
-    def step(self, dt: float, disturbance: np.ndarray) -> None:
-        """Integrate over dt under ``disturbance`` [F_I (3), tau_B (3)]."""
-        self.plant.step(self.applied, dt, disturbance)
-        self.t += dt
-        if self.mode == LAND and self.plant.on_ground and self.armed:
-            self.armed = False
-            self.mode = STANDBY
-            self.text(mav.MAV_SEVERITY_INFO, "landed, disarmed")
+    @property
+    def x(self) -> np.ndarray:
+        """The truth state (a read-only view)."""
+        return self.world.states[self.index]
+
+    @property
+    def t(self) -> float:
+        return self.world.t
+
+    @property
+    def truth(self):
+        return self.world.truth[self.index]
+
+    @property
+    def mode(self) -> int:
+        return self.autopilot.mode
+
+    @property
+    def armed(self) -> bool:
+        return self.autopilot.armed
+
+    @property
+    def failsafe(self) -> bool:
+        return self.autopilot.failsafe
+
+    @property
+    def command(self) -> np.ndarray:
+        return self.autopilot.command
+
+    @property
+    def applied(self) -> np.ndarray:
+        return self.autopilot.applied
 
     def awaiting(self, t_us: int) -> bool:
         """Lockstep: does this vehicle still wait for its command of step t?"""
-        return self.armed and self.mode == OFFBOARD and self.command_stamp_us < t_us
-
-    # ------------------------------------------------------------ modes
-
-    def _enter(self, mode: int) -> None:
-        x = self.plant.x
-        if mode in (HOVER_HOLD, LAND) and self.mode not in (HOVER_HOLD, LAND):
-            self.hold = np.array([x[0], x[1], x[2], x[8]], dtype=float)
-            self.hoverhold.reset()
-        self.mode = mode
-
-    def text(self, severity: int, message: str) -> None:
-        """Queue a STATUSTEXT (MAVLink carries 50 characters)."""
-        self.texts.append((severity, message[:50]))
+        ap = self.autopilot
+        return ap.armed and ap.mode == OFFBOARD and self.command_stamp_us < t_us
 
     # ------------------------------------------------------------ input
 
@@ -304,14 +279,9 @@ class SimVehicle:
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1
-        self.command = u
         self.command_stamp_us = int(msg.time_usec)
-        self.command_rx_t = t
         self.counters["actuator_commands"] += 1
-        if self.failsafe and self.armed:
-            self.failsafe = False
-            self.mode = OFFBOARD
-            self.text(mav.MAV_SEVERITY_NOTICE, "actuator commands back: offboard")
+        self.world.command(self.index, u)
 
     def _command(self, msg, addr: tuple[str, int]) -> None:
         # The autopilot's commands only: a router forwards a command for the
@@ -322,50 +292,25 @@ class SimVehicle:
         cmd = msg.command
         result = mav.MAV_RESULT_ACCEPTED
         p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+        world, i = self.world, self.index
+        refused: str | None = None
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             if p[0] == 1.0:
-                self.armed = True
-                if self.mode == STANDBY:
-                    self._enter(HOVER_HOLD)
+                refused = world.arm(i)
             elif p[0] == 0.0:
-                airborne = not self.plant.on_ground
-                if airborne and int(p[1]) != FORCE_DISARM:
-                    result = mav.MAV_RESULT_DENIED
-                    self.text(mav.MAV_SEVERITY_WARNING, "disarm refused in flight (force: 21196)")
-                else:
-                    self.armed = False
-                    self.mode = STANDBY
-                    self.failsafe = False
+                refused = world.disarm(i, force=math.isfinite(p[1]) and int(p[1]) == FORCE_DISARM)
             else:
                 result = mav.MAV_RESULT_DENIED
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
             custom = int(p[1]) if math.isfinite(p[1]) else -1
             if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or custom not in MODE_NAMES:
                 result = mav.MAV_RESULT_DENIED
-            elif custom == OFFBOARD and not self.armed:
-                result = mav.MAV_RESULT_DENIED
-                self.text(mav.MAV_SEVERITY_WARNING, "offboard refused: not armed")
-            elif custom == OFFBOARD and self.t - self.command_rx_t > self.options.failsafe_timeout_s:
-                result = mav.MAV_RESULT_DENIED
-                self.text(mav.MAV_SEVERITY_WARNING, "offboard refused: no actuator commands streaming")
-            elif custom == STANDBY and self.armed:
-                result = mav.MAV_RESULT_DENIED
             else:
-                self.failsafe = False
-                self._enter(custom)
+                refused = world.set_mode(i, custom)
         elif cmd == mav.MAV_CMD_NAV_LAND:
-            if self.armed:
-                self.failsafe = False
-                self._enter(LAND)
-            else:
-                result = mav.MAV_RESULT_DENIED
+            refused = world.land(i)
         elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
-            if self.armed:
-                self._enter(HOVER_HOLD)
-                height = p[6] if math.isfinite(p[6]) and p[6] > 0 else 5.0
-                self.hold[2] = self.options.ground_down_m - height
-            else:
-                result = mav.MAV_RESULT_DENIED
+            refused = world.takeoff(i, p[6] if math.isfinite(p[6]) and p[6] > 0 else 5.0)
         elif cmd == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             result = self._set_interval(int(p[0]), p[1], addr)
         elif cmd == mav.MAV_CMD_REQUEST_MESSAGE:
@@ -378,6 +323,8 @@ class SimVehicle:
             self.send_to(self._build("AUTOPILOT_VERSION"), addr)
         else:
             result = mav.MAV_RESULT_UNSUPPORTED
+        if refused is not None:
+            result = mav.MAV_RESULT_DENIED
         self.send_to(
             mav.MAVLink_command_ack_message(cmd, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()), addr
         )
@@ -405,7 +352,7 @@ class SimVehicle:
             ("SIM_IXX", t.inertia[0, 0], False),
             ("SIM_IYY", t.inertia[1, 1], False),
             ("SIM_IZZ", t.inertia[2, 2], False),
-            ("FS_TIMEOUT_S", self.options.failsafe_timeout_s, True),
+            ("FS_TIMEOUT_S", self.autopilot.failsafe_timeout_s, True),
             ("SYSID_THISMAV", float(self.sysid), False),
         ]
 
@@ -436,7 +383,7 @@ class SimVehicle:
                     and math.isfinite(msg.param_value)
                     and 0.05 <= msg.param_value <= 10
                 ):
-                    self.options.failsafe_timeout_s = float(msg.param_value)
+                    self.autopilot.failsafe_timeout_s = float(msg.param_value)
                 else:
                     self.counters["rejected_param_set"] += 1
                 self._send_param(i, addr)
@@ -461,9 +408,8 @@ class SimVehicle:
         """Send the state at simulated time t: every stream due at
         ``stream_clock`` (default t; wall time while the start gate holds t),
         and the queued STATUSTEXTs."""
-        self.t = t
         clock = t if stream_clock is None else stream_clock
-        self._x_list = self.plant.x.tolist()
+        self._x_list = self.x.tolist()
         for addr in [a for a, heard in self.peers.items() if t - heard > PEER_TIMEOUT_S]:
             del self.peers[addr]
         built: dict[str, bytes] = {}
@@ -486,9 +432,11 @@ class SimVehicle:
                     self.sock.sendto(data, d)
                 except OSError:
                     self.counters["tx_errors"] += 1
-        while self.texts:
-            severity, text = self.texts.popleft()
-            data = self.codec.encode(mav.MAVLink_statustext_message(severity, text.encode()))
+        texts = self.autopilot.texts
+        while texts:
+            severity, text = texts.popleft()
+            # MAVLink's STATUSTEXT carries 50 characters.
+            data = self.codec.encode(mav.MAVLink_statustext_message(SEVERITY[severity], text[:50].encode()))
             for d in peers + [a.sockaddr for a in self.outs]:
                 try:
                     self.sock.sendto(data, d)
@@ -507,7 +455,7 @@ class SimVehicle:
         return self.codec.encode(self._build(name))
 
     def _build(self, name: str):
-        x = self.plant.x
+        x = self.x
         ms = round(self.t * 1000.0)
         us = round(self.t * 1e6)
         if name == "HEARTBEAT":
@@ -543,7 +491,7 @@ class SimVehicle:
                 round(lat * 1e7),
                 round(lon * 1e7),
                 round((alt0 - x[2]) * 1000),
-                round((self.options.ground_down_m - x[2]) * 1000),
+                round((self.world.ground_down_m - x[2]) * 1000),
                 _i16(x[3] * 100),
                 _i16(x[4] * 100),
                 _i16(x[5] * 100),

@@ -1,4 +1,4 @@
-"""Plant + controller in one process (issue 2, item 9), both schemes."""
+"""Controllers around the World in one process (sim_backend.inprocess), both schemes."""
 
 from __future__ import annotations
 
@@ -13,14 +13,17 @@ import pytest
 
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
-from sim_backend.inprocess import Role, Vehicle, fly
+from companion.core.formation import L_ALPHA, L_L
+from companion.mav.protocol import Role
+from sim_backend.inprocess import Vehicle, fly
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _group(params, scheme: str, truth_scale: float = 1.0):
-    """Leaders hovering; the follower 1 m and 30 deg off its slot."""
+    """Leaders hovering 10 m above the ground; the follower 1 m and 30 deg off its slot."""
     trim = hover_trim(params).state
+    trim[2] = -10.0
     off = np.array([math.cos(math.radians(45)), math.sin(math.radians(45))])  # 1 m, diagonal
     truth = params.perturbed(truth_scale, truth_scale)
     if scheme == "l-alpha":
@@ -30,7 +33,7 @@ def _group(params, scheme: str, truth_scale: float = 1.0):
         x[8] = math.radians(30)
         return [
             Vehicle(params, params, trim),
-            Vehicle(truth, params, x, Role("l-alpha", (0,), (3.0, math.pi, 0.0, 0.0))),
+            Vehicle(truth, params, x, Role(L_ALPHA, (1,), (3.0, math.pi, 0.0, 0.0))),
         ]
     lead2 = trim.copy()
     lead2[1] = 3.0
@@ -41,7 +44,7 @@ def _group(params, scheme: str, truth_scale: float = 1.0):
     return [
         Vehicle(params, params, trim),
         Vehicle(params, params, lead2),
-        Vehicle(truth, params, x, Role("l-l", (0, 1), (3.0, 3.0, math.pi / 2, 0.0))),
+        Vehicle(truth, params, x, Role(L_L, (1, 2), (3.0, 3.0, math.pi / 2, 0.0))),
     ]
 
 
@@ -120,10 +123,11 @@ def test_numpy_fallback_flies_without_numba(tmp_path):
         "assert not HAVE_NUMBA\n"
         "from companion.config.loader import load_heli_params\n"
         "from companion.core.design import ControllerConfig\n"
-        "from sim_backend.inprocess import fly, Vehicle, Role\n"
+        "from sim_backend.inprocess import fly, Vehicle\n"
+        "from companion.mav.protocol import Role\n"
         "from companion.core.dynamics import hover_trim\n"
-        "p = load_heli_params(); t = hover_trim(p).state; x = t.copy(); x[0] = -2.5\n"
-        "log = fly([Vehicle(p, p, t), Vehicle(p, p, x, Role('l-alpha', (0,), (3.0, math.pi, 0.0, 0.0)))], 0.3,"
+        "p = load_heli_params(); t = hover_trim(p).state; t[2] = -10.0; x = t.copy(); x[0] = -2.5\n"
+        "log = fly([Vehicle(p, p, t), Vehicle(p, p, x, Role(1, (1,), (3.0, math.pi, 0.0, 0.0)))], 0.3,"
         " ControllerConfig(horizon_steps=10))\n"
         "assert np.all(np.isfinite(log.x))\n"
         "print('ok', np.nanmedian(log.solve_time_s))\n"

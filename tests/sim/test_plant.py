@@ -10,8 +10,8 @@ from scipy.optimize import brentq
 from companion.config.scenario import GustSpec, TurbulenceSpec
 from companion.core.dynamics import f_c, hover_trim
 from sim_backend.plant import Plant, transition
-from sim_backend.simulator import draw_truth
 from sim_backend.wind import Wind, gust_profile
+from sim_backend.world import draw_truth
 
 
 def test_rk4_matches_scipy_reference(params):

@@ -16,8 +16,8 @@ from support.mavclient import MavClient
 from support.sitl import quiet_scenario, running
 
 from companion.config.scenario import VehicleSpec, load_scenario
+from companion.config.statelog import read_state_log
 from companion.mav.codec import mav
-from sim_backend.simulator import read_state_log
 from sim_backend.vehicle import HOVER_HOLD, OFFBOARD
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -127,7 +127,8 @@ def test_failsafe_takes_over_and_gives_back(params):
         beats = [m for m in after if m.get_type() == "HEARTBEAT"]
         assert beats and beats[-1].custom_mode == OFFBOARD and beats[-1].system_status == mav.MAV_STATE_ACTIVE
         c.close()
-    assert sim.vehicles[0].counters["failsafe_entries"] == 1
+    assert sim.vehicles[0].autopilot.counters["failsafe_entries"] == 1
+    assert sim.summary()["vehicles"][1]["failsafe_entries"] == 1
 
 
 def test_commands_are_acknowledged_and_parameters_listed(params):
