@@ -333,13 +333,11 @@ class World:
                 raise ValueError(
                     f"commands must have shape ({self.n}, {NU}): one row of rotor inputs per helicopter, got {u.shape}"
                 )
-            for i in range(self.n):
-                row = u[i]
-                if np.all(np.isnan(row)):
-                    continue
-                if not np.all(np.isfinite(row)):
-                    raise ValueError(f"commands[{i}] is not finite: {row.tolist()} (a row of NaN means no new command)")
-                self.command(i, row)
+            fresh = ~np.all(np.isnan(u), axis=1)
+            for i in np.flatnonzero(fresh & ~np.all(np.isfinite(u), axis=1)):
+                raise ValueError(f"commands[{i}] is not finite: {u[i].tolist()} (a row of NaN means no new command)")
+            for i in np.flatnonzero(fresh):
+                self.command(int(i), u[i])
         substeps = self._substeps.get(dt)
         if substeps is None:
             substeps = self._substeps[dt] = max(1, math.ceil(dt / self.max_plant_step_s - 1e-9))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import random
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -18,6 +19,8 @@ from support.sitl import quiet_scenario, running
 from companion.config.scenario import VehicleSpec, load_scenario
 from companion.config.statelog import read_state_log
 from companion.mav.codec import mav
+from companion.mav.link import AddressError
+from sim_backend.simulator import SimOptions, Simulator
 from sim_backend.vehicle import HOVER_HOLD, OFFBOARD
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -310,3 +313,69 @@ def test_an_older_command_does_not_replace_a_newer_one(params):
     assert v.counters["stale_commands"] == 1
     # float32 on the wire: the newer command to 1e-6 relative.
     np.testing.assert_allclose(applied, newer, rtol=1e-6)
+
+
+def _free_block(n: int = 6) -> int:
+    """A base port whose vehicles' ports 1..n are free now (real sockets, closed again)."""
+    for _ in range(50):
+        base = random.randrange(20000, 60000, 10)
+        socks = []
+        try:
+            for s in range(1, n + 1):
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(sock)
+                sock.bind(("127.0.0.1", base + s))
+            return base
+        except OSError:
+            continue
+        finally:
+            for sock in socks:
+                sock.close()
+    raise RuntimeError("no free block of UDP ports on 127.0.0.1")
+
+
+def _sitl_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "sim_backend.cli", "--duration", "0.1", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+def test_cli_on_a_busy_port_names_it_in_one_line():
+    base = _free_block()
+    squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    squatter.bind(("127.0.0.1", base + 3))  # vehicle 3's port, taken
+    try:
+        out = _sitl_cli("--base-port", str(base))
+    finally:
+        squatter.close()
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert f"cannot bind UDP 127.0.0.1:{base + 3}" in out.stderr and "--base-port" in out.stderr
+
+
+def test_cli_with_an_address_this_host_does_not_have_names_it_in_one_line():
+    # 192.0.2.1 is TEST-NET-1 (RFC 5737): documentation only, on no host.
+    out = _sitl_cli("--bind", "192.0.2.1", "--base-port", str(_free_block()))
+    assert out.returncode == 2, out.stderr
+    assert "Traceback" not in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+    assert "cannot bind UDP 192.0.2.1:" in out.stderr and "--bind" in out.stderr
+
+
+def test_a_simulator_that_cannot_bind_closes_what_it_opened():
+    base = _free_block()
+    squatter = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    squatter.bind(("127.0.0.1", base + 4))
+    try:
+        with pytest.raises(AddressError, match=f"127.0.0.1:{base + 4}"):
+            Simulator(load_scenario(), SimOptions(base_port=base))
+    finally:
+        squatter.close()
+    # Vehicles 1-3 had bound their ports: they are free again.
+    for s in (1, 2, 3):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.bind(("127.0.0.1", base + s))
+        sock.close()
