@@ -1,9 +1,13 @@
-"""``heliform-companion bench``: the controller's cost per update, measured.
+"""The controller's cost per update, measured.
+
+    python benchmarks/controller.py [--json] [--duration S] [--method M]
 
 For each scheme (l-alpha, l-l), each (k_max, N_t) cell of the paper's
-Table I and each method (C/GMRES, the Newton baseline) it flies the same
-closed loop in process (a follower 1 m and 30 deg off its slot behind
-hovering leaders, RK4 plant at 2 ms, control at 100 Hz) and times every
+Table I and the shipped default (the default scenario's controller), and
+each method (C/GMRES, the Newton baseline) it flies the same closed loop in
+process (``sim_backend.inprocess``: the SITL's World, a follower 1 m and
+30 deg off its slot behind leaders on their hover-hold, RK4 plant at 2 ms,
+control at 100 Hz) and times every
 ``update`` call, C/GMRES flying and the others shadowing it at the same
 states in the same control period (a fair ratio on a noisy machine):
 median and p99 over the whole flight after the first
@@ -23,13 +27,21 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+# Run as a script from a checkout: its packages, whether installed or not.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
+from companion.core.formation import L_ALPHA, L_L
 from companion.core.jit import backend
 from companion.core.params import HeliParams
+from companion.mav.protocol import Role
+
+PROG = "python benchmarks/controller.py"
 
 CELLS = ((2, 5), (2, 20), (5, 5), (5, 20))  # (k_max, N_t) of Table I
 TABLE_I = {
@@ -67,21 +79,31 @@ class Row:
     newton_iterations_median: float
     newton_iterations_max: float
     flops_eq: int
-    flops_table_i: int
+    flops_table_i: int | None  # None: a cell Table I does not have (the shipped default)
     time_vs_cgmres_same_flight: float
 
 
+def shipped_cell() -> tuple[int, int]:
+    """(k_max, N_t) of the controller the default flight flies."""
+    from companion.config.scenario import load_scenario
+
+    c = load_scenario().controller
+    return c.k_max, c.horizon_steps
+
+
 def _scenario(params: HeliParams, scheme: str):
-    from sim_backend.inprocess import Role, Vehicle
+    """Leaders hovering 10 m up; the follower 1 m and 30 deg off its slot."""
+    from sim_backend.inprocess import Vehicle
 
     trim = hover_trim(params).state
+    trim[2] = -10.0
     lead1 = trim.copy()
     if scheme == "l-alpha":
         x = trim.copy()
         x[0], x[1], x[8] = -3.0 + 0.7071, 0.7071, math.radians(30)
         return [
             Vehicle(params, params, lead1),
-            Vehicle(params, params, x, Role("l-alpha", (0,), (3.0, math.pi, 0.0, 0.0))),
+            Vehicle(params, params, x, Role(L_ALPHA, (1,), (3.0, math.pi, 0.0, 0.0))),
         ]
     lead2 = trim.copy()
     lead2[1] = 3.0
@@ -90,7 +112,7 @@ def _scenario(params: HeliParams, scheme: str):
     return [
         Vehicle(params, params, lead1),
         Vehicle(params, params, lead2),
-        Vehicle(params, params, x, Role("l-l", (0, 1), (3.0, 3.0, math.pi / 2, 0.0))),
+        Vehicle(params, params, x, Role(L_L, (1, 2), (3.0, 3.0, math.pi / 2, 0.0))),
     ]
 
 
@@ -159,7 +181,7 @@ def run_cells(
                 newton_iterations_median=float(np.median(its[1:])) if kind == "newton" else 0.0,
                 newton_iterations_max=float(np.max(its[1:])) if kind == "newton" else 0.0,
                 flops_eq=flops_eq30_31(scheme, k_max, n_t),
-                flops_table_i=TABLE_I[(scheme, k_max, n_t)],
+                flops_table_i=TABLE_I.get((scheme, k_max, n_t)),
                 time_vs_cgmres_same_flight=ratio,
             )
         )
@@ -179,15 +201,18 @@ def warm_up(params: HeliParams) -> float:
 
 def run(
     duration_s: float = 10.0,
-    cells: tuple[tuple[int, int], ...] = CELLS,
+    cells: tuple[tuple[int, int], ...] | None = None,
     methods: tuple[str, ...] = ("cgmres", "newton", "newton-plain"),
     schemes: tuple[str, ...] = ("l-alpha", "l-l"),
     config: ControllerConfig | None = None,
 ) -> dict:
     from companion.config.loader import load_heli_params
+    from companion.config.scenario import load_scenario
 
     params = load_heli_params()
-    base = config or ControllerConfig()
+    base = config or load_scenario().controller  # what flies, Table I's cells changing k_max and N_t only
+    if cells is None:  # Table I's, and the one that flies
+        cells = CELLS if shipped_cell() in CELLS else (*CELLS, shipped_cell())
     jit_s = warm_up(params)
     t0 = time.perf_counter()
     if "cgmres" not in methods:
@@ -200,6 +225,7 @@ def run(
         "duration_s": duration_s,
         "jit_or_cache_load_s": jit_s,
         "config": asdict(base),
+        "shipped_cell": list(shipped_cell()),
         "wall_s": time.perf_counter() - t0,
         "rows": [asdict(r) for r in rows],
     }
@@ -218,12 +244,16 @@ def format_table(result: dict) -> str:
         head,
         "-" * len(head),
     ]
+    shipped = tuple(result.get("shipped_cell", ()))
     for r in result["rows"]:
+        table_i = "-" if r["flops_table_i"] is None else str(r["flops_table_i"])
+        if (r["k_max"], r["n_t"]) == shipped:
+            table_i += " *"
         lines.append(
             f"{r['scheme']:8} {r['k_max']:5d} {r['n_t']:4d} {r['method']:12} {r['median_us']:10.1f} {r['p99_us']:8.1f} "
             f"{r['p99_over_median']:7.2f} {r['max_us']:8.0f} {r['first_update_ms']:9.1f} {r['f_after_median']:10.2e} "
             f"{r['final_error_m']:7.3f} {r['newton_iterations_median']:5.0f}/{r['newton_iterations_max']:<4.0f} "
-            f"{r['flops_eq']:9d} {r['flops_table_i']:8d}"
+            f"{r['flops_eq']:9d} {table_i:>8}"
         )
     by = {(r["scheme"], r["k_max"], r["n_t"], r["method"]): r for r in result["rows"]}
     ratios = []
@@ -237,13 +267,16 @@ def format_table(result: dict) -> str:
         ]
         if parts:
             ratios.append(f"  {s:8} k_max={k} N_t={n:2d}: " + ", ".join(parts))
+    if shipped:
+        k, n = shipped
+        lines += ["", f"* the shipped default, k_max = {k}, N_t = {n} (the default scenario's controller)"]
     if ratios:
         lines += ["", "median time per update relative to C/GMRES, both timed in the same flight:", *ratios]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="heliform-companion bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of a table")
     parser.add_argument(
         "--duration", type=float, default=10.0, metavar="S", help="simulated seconds per flight (default 10)"
@@ -265,3 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(format_table(result))
     return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
