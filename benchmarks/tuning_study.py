@@ -2,10 +2,11 @@
 
     python benchmarks/tuning_study.py [--quick] [--json FILE]
 
-Every flight is the in-process closed loop of the tests (leaders hovering,
-the follower 1 m and 30 deg off its slot, RK4 plant at 2 ms, control at
-100 Hz). A flight "converges" when, over its last two seconds, the
-formation error stays under 5 cm (angles times their lever arm) and 1 deg.
+Every flight is the in-process closed loop of the tests: controllers
+around the SITL's World (leaders on their hover-hold 10 m up, the follower
+1 m and 30 deg off its slot, RK4 plant at 2 ms, control at 100 Hz). A
+flight "converges" when, over its last two seconds, the formation error
+stays under 5 cm (angles times their lever arm) and 1 deg.
 """
 
 from __future__ import annotations
@@ -26,25 +27,30 @@ import numpy as np
 from companion.config.loader import load_heli_params
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
-from sim_backend.inprocess import Role, Vehicle, fly
+from companion.core.formation import L_ALPHA, L_L
+from companion.mav.protocol import Role
+from sim_backend.inprocess import Vehicle, fly
+
+ALTITUDE_M = 10.0  # above the World's ground
 
 
 def group(params, scheme: str, scale: float = 1.0):
     trim = hover_trim(params).state
+    trim[2] = -ALTITUDE_M
     off = np.array([math.sqrt(0.5), math.sqrt(0.5)])
     truth = params.perturbed(scale, scale)
     x = trim.copy()
     x[8] = math.radians(30)
     if scheme == "l-alpha":
         x[:2] = np.array([-3.0, 0.0]) + off
-        return [Vehicle(params, params, trim), Vehicle(truth, params, x, Role("l-alpha", (0,), (3.0, math.pi, 0, 0)))]
+        return [Vehicle(params, params, trim), Vehicle(truth, params, x, Role(L_ALPHA, (1,), (3.0, math.pi, 0, 0)))]
     lead2 = trim.copy()
     lead2[1] = 3.0
     x[:2] = np.array([-1.5 * math.sqrt(3), 1.5]) + off
     return [
         Vehicle(params, params, trim),
         Vehicle(params, params, lead2),
-        Vehicle(truth, params, x, Role("l-l", (0, 1), (3.0, 3.0, math.pi / 2, 0))),
+        Vehicle(truth, params, x, Role(L_L, (1, 2), (3.0, 3.0, math.pi / 2, 0))),
     ]
 
 
@@ -176,7 +182,7 @@ def robustness(quick: bool) -> list[dict]:
             x = vehicles[-1].x0
             slot = np.array([-3.0, 0.0]) if scheme == "l-alpha" else np.array([-1.5 * math.sqrt(3), 1.5])
             x[:2] = slot + dist * np.array([math.cos(ang), math.sin(ang)])
-            x[2] = trim_of(params).state[2] + dz
+            x[2] = trim_of(params).state[2] - ALTITUDE_M + dz
             x[8] = math.radians(dyaw)
             o = outcome(scheme, fly(vehicles, 20.0, cfg))
             ok += o["converged"]
