@@ -65,7 +65,7 @@ def draw_truth(nominal: HeliParams, pct: float, rng: np.random.Generator) -> Hel
     return nominal.perturbed(m, i, drag_nspm=drag)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # an array inside: identity, not value, equality
 class Airframe:
     """One helicopter as every ``reset`` builds it.
 

@@ -181,3 +181,19 @@ def test_a_seed_draws_the_truth_within_the_uncertainty_and_reset_redraws_it():
     assert followers and first != second
     for k in followers:  # U(0.8, 1.2) of the nominal mass: 20 %
         assert 0.8 * nominal.mass_kg <= first[k] <= 1.2 * nominal.mass_kg
+
+
+@pytest.mark.parametrize("scale", [0.8, 1.2])
+def test_hover_hold_climbs_to_its_point_with_20_percent_mismatch(params, scale):
+    """Takeoff to 13 m from a hover at 10 m, the truth's mass and inertia 20 %
+    off the autopilot's model. Measured: within 0.6 mm of 13 m over 20-30 s,
+    the overshoot at most 1.2 m (the integral learning the weight); asserted
+    at 1 cm and 2 m. The hold point, not the model, fixes where it settles."""
+    x = hover_trim(params).state
+    x[2] = -10.0
+    world = World([Airframe(params, x, "air", truth=params.perturbed(scale, scale))])
+    assert world.takeoff(0, 13.0) is None
+    states = np.array([world.step(None, 0.01)[0] for _ in range(3000)])
+    assert np.abs(states[2000:, 2] + 13.0).max() < 0.01
+    assert states[:, 2].min() > -15.0
+    assert np.hypot(states[:, 0], states[:, 1]).max() < 0.01  # a vertical climb stays over its point
