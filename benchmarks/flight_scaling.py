@@ -1,4 +1,4 @@
-"""Lockstep formation flights of 6, 12, 24 and 48 helicopters (issue 5).
+"""Lockstep formation flights of 6, 12, 24 and 48 helicopters.
 
     python benchmarks/flight_scaling.py [--sizes 6,12,24,48] [--duration 10]
 

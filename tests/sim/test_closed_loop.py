@@ -62,7 +62,7 @@ def test_follower_converges_to_its_slot(params, scheme):
     e = log.error[:, -1]
     pos = _position_error(scheme, e)
     assert pos[0] > 0.5  # it did start off its slot
-    # Issue 2: under 5 cm and 1 deg within 10 s -- and it stays there.
+    # The requirement: under 5 cm and 1 deg within 10 s -- and it stays there.
     after = log.t >= 9.0
     assert pos[after].max() < 0.05
     assert np.degrees(np.abs(e[after, 3])).max() < 1.0

@@ -1,4 +1,4 @@
-"""The SITL over real UDP with a scripted pymavlink client (issue 3)."""
+"""The SITL over real UDP with a scripted pymavlink client."""
 
 from __future__ import annotations
 
@@ -238,7 +238,7 @@ MAVPROXY = shutil.which("mavproxy.py") or shutil.which("mavproxy.py", path=str(P
 
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy comes with the test extra")
 def test_mavproxy_sees_the_paper_six(tmp_path):
-    """Done-when of issue 3: heliform-sitl with no scenario starts six
+    """heliform-sitl with no scenario starts six
     helicopters and MAVProxy on udpin:127.0.0.1:PORT detects each of them."""
     port = random.randrange(30000, 40000)
     base = random.randrange(40000, 50000, 10)
