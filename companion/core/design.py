@@ -8,7 +8,7 @@ into an ``OCP`` and a C/GMRES (or Newton) controller.
 Angle outputs are weighted in metres: an error of beta at distance rho from
 the axis is a displacement of about rho * beta, so Q_alpha = q_pos l_d^2 and
 Q_beta = q_pos rho_d^2. Without that, unit weights mix metres and radians
-badly (PAPER_NOTES).
+badly.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.core.cgmres.controller import Controller, SolverSettings
 from companion.core.formation import L_ALPHA, L_L, TRACK
-from companion.core.nmpc import CGMRESController, NewtonController, SolverSettings
 from companion.core.ocp import OCP
 from companion.core.params import HeliParams
 from companion.core.state import NX
@@ -163,11 +163,8 @@ def make_controller(
     desired: np.ndarray,
     leader_separation_m: float | None = None,
     method: str = "cgmres",
-) -> CGMRESController | NewtonController:
+) -> Controller:
     """A ready controller for one follower (``method``: 'cgmres' or 'newton')."""
     ocp = make_problem(params, config, scheme, desired, leader_separation_m)
     target = FormationTarget(scheme, np.asarray(desired, dtype=float))
-    cls = {"cgmres": CGMRESController, "newton": NewtonController}.get(method)
-    if cls is None:
-        raise ValueError(f"unknown method {method!r}; expected 'cgmres' or 'newton'")
-    return cls(ocp, target, config.solver_settings())
+    return Controller(ocp, target, config.solver_settings(), method=method)

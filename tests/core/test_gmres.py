@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.core.gmres import gmres_dense
+from companion.core.cgmres.gmres import gmres_dense
 
 
 def test_full_gmres_equals_dense_solve(rng):

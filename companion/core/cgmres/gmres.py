@@ -8,9 +8,9 @@ The caller writes ``A V[k]`` into ``V[k+1]`` between the pieces::
         V[k + 1] = A @ V[k]            # any mat-vec: dense, forward-difference
         res = gmres_arnoldi(k, V, H, cs, sn, g)
         k += 1
-        if res <= tol * beta:
+        if res <= tol * beta or not math.isfinite(res):
             break
-    gmres_finish(k, V, H, g, y, x)    # x += V[:k]^T y
+    gmres_finish(k, V, H, g, y, x)    # x += V[:k]^T y (NaN if res is NaN)
 
 This keeps the Krylov method generic (tested against a dense solve) while
 the controllers inline their own mat-vec into one compiled kernel; numba
@@ -50,7 +50,8 @@ def gmres_begin(r0, V, g):
 @njit
 def gmres_arnoldi(k, V, H, cs, sn, g):
     """Orthonormalize V[k+1] (= A V[k]) and update the rotations; returns the
-    residual norm of the least-squares problem after k + 1 iterations."""
+    residual norm of the least-squares problem after k + 1 iterations, NaN
+    when the mat-vec was not finite (the caller must stop then)."""
     n = V.shape[1]
     w = V[k + 1]
     for j in range(k + 1):
@@ -64,6 +65,13 @@ def gmres_arnoldi(k, V, H, cs, sn, g):
     for i in range(n):
         hn += w[i] * w[i]
     hn = math.sqrt(hn)
+    if not math.isfinite(hn):
+        # A mat-vec that gave NaN or inf: the rotations below would turn the
+        # NaN into sn = 0 and report a residual of 0, a false convergence.
+        H[k + 1, k] = math.nan
+        g[k] = math.nan
+        g[k + 1] = math.nan
+        return math.nan
     H[k + 1, k] = hn
     if hn > 0.0:
         inv = 1.0 / hn
@@ -120,7 +128,7 @@ def gmres_dense(A, b, x, k_max, tol):
         V[k + 1] = A @ V[k]
         res = gmres_arnoldi(k, V, H, cs, sn, g)
         k += 1
-        if res <= tol * beta:
+        if res <= tol * beta or not math.isfinite(res):
             break
     gmres_finish(k, V, H, g, y, x)
     return k, res

@@ -1,0 +1,1 @@
+"""The formation NMPC, one piece a module: see ``controller`` for the API."""
