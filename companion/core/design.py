@@ -22,7 +22,7 @@ from companion.core.cgmres.controller import Controller, SolverSettings
 from companion.core.formation import L_ALPHA, L_L, TRACK
 from companion.core.ocp import OCP
 from companion.core.params import HeliParams
-from companion.core.state import NX
+from companion.core.state import I_PITCH, I_ROLL, NX, RATE, VEL
 from companion.core.target import FormationTarget
 
 
@@ -135,9 +135,9 @@ def make_problem(
     """The OCP of a role: prediction model, horizon and scaled weights."""
     qm = output_weights(config, scheme, np.asarray(desired, dtype=float), leader_separation_m)
     w = np.zeros(NX)
-    w[3:6] = config.w_velocity
-    w[6:8] = config.w_attitude
-    w[9:12] = config.w_rate
+    w[VEL] = config.w_velocity
+    w[I_ROLL : I_PITCH + 1] = config.w_attitude
+    w[RATE] = config.w_rate
     return OCP(
         model=params,
         scheme=scheme,

@@ -18,34 +18,46 @@ used by the costate recursion; the dense Jacobians are built from it.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from companion.core import fmath
 from companion.core.jit import njit, njit_exact, njit_inline
 from companion.core.params import HP_CD, HP_G, HP_I, HP_IINV, HP_KM, HP_LR, HP_LT, HP_M, HeliParams
-from companion.core.state import NU, NX
+from companion.core.state import I_PITCH, I_ROLL, I_YAW, NU, NX
 
 NO_DISTURBANCE = np.zeros(6)
 NO_DISTURBANCE.flags.writeable = False
 
 
+@njit_inline
+def rotation_entries(cf, sf, ct, st, cp, sp):
+    """R_IB = Rz(psi) Ry(theta) Rx(phi) (body FRD to inertial NED), row-major,
+    from the cosines and sines of roll, pitch and yaw: the one place the
+    rotation is written out."""
+    return (
+        ct * cp,
+        sf * st * cp - cf * sp,
+        cf * st * cp + sf * sp,
+        ct * sp,
+        sf * st * sp + cf * cp,
+        cf * st * sp - sf * cp,
+        -st,
+        sf * ct,
+        cf * ct,
+    )
+
+
 @njit
 def rotation_into(phi, theta, psi, out):
-    """R_IB = Rz(psi) Ry(theta) Rx(phi): body FRD to inertial NED."""
-    cf, sf = math.cos(phi), math.sin(phi)
-    ct, st = math.cos(theta), math.sin(theta)
-    cp, sp = math.cos(psi), math.sin(psi)
-    out[0, 0] = ct * cp
-    out[0, 1] = sf * st * cp - cf * sp
-    out[0, 2] = cf * st * cp + sf * sp
-    out[1, 0] = ct * sp
-    out[1, 1] = sf * st * sp + cf * cp
-    out[1, 2] = cf * st * sp - sf * cp
-    out[2, 0] = -st
-    out[2, 1] = sf * ct
-    out[2, 2] = cf * ct
+    """R_IB = Rz(psi) Ry(theta) Rx(phi) into the 3 x 3 ``out``."""
+    r = rotation_entries(
+        fmath.cos(phi), fmath.sin(phi), fmath.cos(theta), fmath.sin(theta), fmath.cos(psi), fmath.sin(psi)
+    )
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = r[3 * i + j]
 
 
 FRAME = 15  # cos/sin of roll, pitch, yaw, then R_IB row-major
@@ -68,8 +80,8 @@ def sincos(a):
     reduction loses bits, and libm takes over.
     """
     if not abs(a) < 1e5:
-        return math.sin(a), math.cos(a)
-    n = math.floor(a * _TWO_OVER_PI + 0.5)
+        return fmath.sin(a), fmath.cos(a)
+    n = fmath.floor(a * _TWO_OVER_PI + 0.5)
     r = (a - n * _PIO2_HI) - n * _PIO2_LO
     z = r * r
     s = r + r * z * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
@@ -88,19 +100,13 @@ def sincos(a):
 def frame_into(x, fr):
     """The trigonometry of x's attitude, computed once per horizon node and
     shared by the dynamics, its derivatives and the formation outputs."""
-    sf, cf = sincos(x[6])
-    st, ct = sincos(x[7])
-    sp, cp = sincos(x[8])
+    sf, cf = sincos(x[I_ROLL])
+    st, ct = sincos(x[I_PITCH])
+    sp, cp = sincos(x[I_YAW])
     fr[0], fr[1], fr[2], fr[3], fr[4], fr[5] = cf, sf, ct, st, cp, sp
-    fr[6] = ct * cp
-    fr[7] = sf * st * cp - cf * sp
-    fr[8] = cf * st * cp + sf * sp
-    fr[9] = ct * sp
-    fr[10] = sf * st * sp + cf * cp
-    fr[11] = cf * st * sp - sf * cp
-    fr[12] = -st
-    fr[13] = sf * ct
-    fr[14] = cf * ct
+    r = rotation_entries(cf, sf, ct, st, cp, sp)
+    for k in range(9):
+        fr[6 + k] = r[k]
 
 
 @njit
@@ -250,26 +256,26 @@ def trim_into(hp, yaw, dist, u_out):
     m, g = hp[HP_M], hp[HP_G]
     lr, lt, km = hp[HP_LR], hp[HP_LT], hp[HP_KM]
     wx, wy, wz = -dist[0], -dist[1], -(dist[2] + m * g)
-    big_w = math.sqrt(wx * wx + wy * wy + wz * wz)
+    big_w = fmath.sqrt(wx * wx + wy * wy + wz * wz)
     kappa = km / lt
     delta = dist[5] / lt
     a = 1.0 + kappa * kappa
     disc = kappa * kappa * delta * delta - a * (delta * delta - big_w * big_w)
-    t_main = (kappa * delta + math.sqrt(max(disc, 0.0))) / a
+    t_main = (kappa * delta + fmath.sqrt(max(disc, 0.0))) / a
     t_tail = kappa * t_main - delta
     u_out[0] = -dist[3]
     u_out[1] = lr * t_main - dist[4]
     u_out[2] = t_main
     u_out[3] = t_tail
     # Required force in the yaw-rotated frame.
-    cp, sp = math.cos(yaw), math.sin(yaw)
+    cp, sp = fmath.cos(yaw), fmath.sin(yaw)
     fx = cp * wx + sp * wy
     fy = -sp * wx + cp * wy
     fz = wz
-    theta = math.atan2(-fx, -fz)
-    zb = -math.sqrt(fx * fx + fz * fz)
-    phi = math.atan2(zb, fy) - math.atan2(-t_main, -t_tail)
-    phi = math.atan2(math.sin(phi), math.cos(phi))
+    theta = fmath.atan2(-fx, -fz)
+    zb = -fmath.sqrt(fx * fx + fz * fz)
+    phi = fmath.atan2(zb, fy) - fmath.atan2(-t_main, -t_tail)
+    phi = fmath.atan2(fmath.sin(phi), fmath.cos(phi))
     return phi, theta
 
 
@@ -324,5 +330,5 @@ def hover_trim(params: HeliParams, yaw: float = 0.0, disturbance: np.ndarray | N
     u = np.empty(NU)
     phi, theta = trim_into(params.packed, float(yaw), _dist(disturbance), u)
     x = np.zeros(NX)
-    x[6], x[7], x[8] = phi, theta, yaw
+    x[I_ROLL], x[I_PITCH], x[I_YAW] = phi, theta, yaw
     return Trim(state=x, input=u)

@@ -41,10 +41,11 @@ import math
 
 import numpy as np
 
-from companion.core.dynamics import FRAME, frame_into, sincos
+from companion.core import fmath
+from companion.core.dynamics import FRAME, frame_into, rotation_entries, sincos
 from companion.core.jit import njit, njit_inline
 from companion.core.params import HP_D, HeliParams
-from companion.core.state import NX
+from companion.core.state import I_PITCH, I_ROLL, I_YAW, NX
 
 TRACK = 0
 L_ALPHA = 1
@@ -73,27 +74,28 @@ _TWO_PI = 2.0 * math.pi
 def wrap_angle(a):
     """a wrapped into [-pi, pi) by arithmetic (no transcendental call: it
     runs twice per horizon node per residual)."""
-    return a - _TWO_PI * math.floor((a + math.pi) / _TWO_PI)
+    return a - _TWO_PI * fmath.floor((a + math.pi) / _TWO_PI)
 
 
 @njit_inline
 def control_point_into(x, hp, out):
     """out = p + R_IB d: the control point of a helicopter in NED [m]."""
-    sf, cf = sincos(x[6])
-    st, ct = sincos(x[7])
-    sp, cp = sincos(x[8])
+    sf, cf = sincos(x[I_ROLL])
+    st, ct = sincos(x[I_PITCH])
+    sp, cp = sincos(x[I_YAW])
     dx, dy, dz = hp[HP_D], hp[HP_D + 1], hp[HP_D + 2]
-    out[0] = x[0] + ct * cp * dx + (sf * st * cp - cf * sp) * dy + (cf * st * cp + sf * sp) * dz
-    out[1] = x[1] + ct * sp * dx + (sf * st * sp + cf * cp) * dy + (cf * st * sp - sf * cp) * dz
-    out[2] = x[2] - st * dx + sf * ct * dy + cf * ct * dz
+    r = rotation_entries(cf, sf, ct, st, cp, sp)
+    out[0] = x[0] + r[0] * dx + r[1] * dy + r[2] * dz
+    out[1] = x[1] + r[3] * dx + r[4] * dy + r[5] * dz
+    out[2] = x[2] + r[6] * dx + r[7] * dy + r[8] * dz
 
 
 @njit
 def geometry_into(state, hp, out):
     """out = (p_c (3), cos psi, sin psi, v (3)) of one leader state."""
     control_point_into(state, hp, out)
-    out[3] = math.cos(state[8])
-    out[4] = math.sin(state[8])
+    out[3] = fmath.cos(state[8])
+    out[4] = fmath.sin(state[8])
     out[5] = state[3]
     out[6] = state[4]
     out[7] = state[5]
@@ -166,7 +168,7 @@ def output_into(scheme, yaw_rel, x, hp, geo1, geo2, y, jac):
 @njit_inline
 def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
     """``output_into`` with x's attitude trigonometry ``fr`` at hand."""
-    psi = x[8] - geo1[8] if yaw_rel else x[8]
+    psi = x[I_YAW] - geo1[8] if yaw_rel else x[I_YAW]
     cf, sf = fr[0], fr[1]
     r00, r01, r02 = fr[6], fr[7], fr[8]
     r10, r11, r12 = fr[9], fr[10], fr[11]
@@ -196,8 +198,8 @@ def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
         # Eqs. (13)-(14): distances to both leaders' control points.
         a_x, a_y, a_z = pcx - geo1[0], pcy - geo1[1], pcz - geo1[2]
         b_x, b_y, b_z = pcx - geo2[0], pcy - geo2[1], pcz - geo2[2]
-        la = math.sqrt(a_x * a_x + a_y * a_y + a_z * a_z)
-        lb = math.sqrt(b_x * b_x + b_y * b_y + b_z * b_z)
+        la = fmath.sqrt(a_x * a_x + a_y * a_y + a_z * a_z)
+        lb = fmath.sqrt(b_x * b_x + b_y * b_y + b_z * b_z)
         y[0] = la
         y[1] = lb
         ia = 1.0 / max(la, _EPS)
@@ -207,7 +209,7 @@ def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
         # Eqs. (15)-(16), signed: c = unit l12, n = e_z x c, m = c x n;
         # beta = atan2(a . n, a . m) is the angle of a about the axis c.
         c_x, c_y, c_z = geo2[0] - geo1[0], geo2[1] - geo1[1], geo2[2] - geo1[2]
-        lc = math.sqrt(c_x * c_x + c_y * c_y + c_z * c_z)
+        lc = fmath.sqrt(c_x * c_x + c_y * c_y + c_z * c_z)
         ic = 1.0 / max(lc, _EPS)
         c_x, c_y, c_z = c_x * ic, c_y * ic, c_z * ic
         n_x, n_y, n_z = -c_y, c_x, 0.0
@@ -216,7 +218,7 @@ def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
         m_z = c_x * n_y - c_y * n_x
         s = a_x * n_x + a_y * n_y
         c = a_x * m_x + a_y * m_y + a_z * m_z
-        y[2] = math.atan2(s, c)
+        y[2] = fmath.atan2(s, c)
         den = 1.0 / (s * s + c * c + _EPS * _EPS)
         gc_x = (c * n_x - s * m_x) * den
         gc_y = (c * n_y - s * m_y) * den
@@ -251,9 +253,9 @@ def output_frame(scheme, yaw_rel, x, fr, hp, geo1, geo2, y, jac):
         jac[1, 0], jac[1, 1], jac[1, 3], jac[1, 4], jac[1, 5] = jy0, jy1, jy3, jy4, jy5
         return
     # Eq. (9) with the four-quadrant arctangent.
-    ll = math.sqrt(px * px + py * py)
+    ll = fmath.sqrt(px * px + py * py)
     y[0] = ll
-    y[1] = math.atan2(py, px)
+    y[1] = fmath.atan2(py, px)
     il = 1.0 / max(ll, _EPS)
     ia = 1.0 / (ll * ll + _EPS * _EPS)
     gl_x, gl_y = px * il, py * il

@@ -21,7 +21,7 @@ import numpy as np
 from companion.core.dynamics import fc_into
 from companion.core.jit import njit
 from companion.core.params import HP_G, HP_I, HP_M, HeliParams
-from companion.core.state import NX
+from companion.core.state import I_P, I_VN, NX
 
 # The observer's state array, declared once: (name, length) in order.
 FIELDS = (
@@ -68,13 +68,13 @@ def observer_step(x_prev, x, u_prev, dt, gain_f, gain_t, limit_f, limit_t, hp, d
     m = hp[HP_M]
     inv_dt = 1.0 / dt
     for k in range(3):
-        acc = (x[3 + k] - x_prev[3 + k]) * inv_dt - fd[3 + k]
+        acc = (x[I_VN + k] - x_prev[I_VN + k]) * inv_dt - fd[I_VN + k]
         dist[k] += gain_f * m * acc
         dist[k] = min(max(dist[k], -limit_f), limit_f)
     for r in range(3):
         acc = 0.0
         for c in range(3):
-            acc += hp[HP_I + 3 * r + c] * ((x[9 + c] - x_prev[9 + c]) * inv_dt - fd[9 + c])
+            acc += hp[HP_I + 3 * r + c] * ((x[I_P + c] - x_prev[I_P + c]) * inv_dt - fd[I_P + c])
         dist[3 + r] += gain_t * acc
         dist[3 + r] = min(max(dist[3 + r], -limit_t), limit_t)
 

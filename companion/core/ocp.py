@@ -58,7 +58,7 @@ from companion.core.cgmres.residual import (
 )
 from companion.core.formation import GEO, N_LEADERS, leader_geometry_into
 from companion.core.params import HeliParams
-from companion.core.state import NU, NX
+from companion.core.state import I_YAW, NU, NX
 
 
 def reference(model: HeliParams, yaw: float = 0.0, disturbance: np.ndarray | None = None) -> np.ndarray:
@@ -196,7 +196,7 @@ class OCP:
             obst = np.zeros((2, ob.shape[0], n1, 3))
             obst[0] = ob
         dist = np.zeros(6) if disturbance is None else np.asarray(disturbance, dtype=float)
-        ref = reference(self.model, float(np.asarray(x0)[8]), dist)
+        ref = reference(self.model, float(np.asarray(x0)[I_YAW]), dist)
         if uref is not None:
             ref[:NU] = uref
         F = np.empty(self.size)

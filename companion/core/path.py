@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.core.state import NX
+from companion.core.state import I_R, I_YAW, NX, POS, VEL
+from companion.core.target import quintic
 
 
 @dataclass(frozen=True)
@@ -41,8 +42,7 @@ class PathSpec:
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+    return quintic(np.clip(s, 0.0, 1.0))
 
 
 class VirtualLeader:
@@ -158,9 +158,9 @@ class VirtualLeader:
         times = np.asarray(times, dtype=float)
         out = np.zeros((times.size, NX))
         if self._length <= 0.0:
-            out[:, 0:3] = self._start
+            out[:, POS] = self._start
             if self.spec.yaw_deg is not None:
-                out[:, 8] = math.radians(self.spec.yaw_deg)
+                out[:, I_YAW] = math.radians(self.spec.yaw_deg)
             return out
         s = np.interp(times, self._t, self._s)
         speed = np.interp(times, self._t[1:], self._speed)
@@ -191,13 +191,13 @@ class VirtualLeader:
             )
             tan[m] = t3 / np.linalg.norm(t3, axis=1)[:, None]
             curv[m] = sign / radius
-        out[:, 0:3] = pos
-        out[:, 3:6] = tan * speed[:, None]
+        out[:, POS] = pos
+        out[:, VEL] = tan * speed[:, None]
         if self.spec.yaw_deg is None:
-            out[:, 8] = np.arctan2(tan[:, 1], tan[:, 0])
-            out[:, 11] = curv * speed * np.hypot(tan[:, 0], tan[:, 1])
+            out[:, I_YAW] = np.arctan2(tan[:, 1], tan[:, 0])
+            out[:, I_R] = curv * speed * np.hypot(tan[:, 0], tan[:, 1])
         else:
-            out[:, 8] = math.radians(self.spec.yaw_deg)
+            out[:, I_YAW] = math.radians(self.spec.yaw_deg)
         return out
 
     def state(self, t: float) -> np.ndarray:
@@ -206,11 +206,11 @@ class VirtualLeader:
         s = float(np.interp(t, self._t, self._s))
         speed = float(np.interp(t, self._t[1:], self._speed)) if self._length > 0 else 0.0
         pos, tangent, curvature = self._at_distance(s)
-        x[0:3] = pos
-        x[3:6] = tangent * speed
+        x[POS] = pos
+        x[VEL] = tangent * speed
         if self.spec.yaw_deg is None:
-            x[8] = math.atan2(tangent[1], tangent[0])
-            x[11] = curvature * speed * math.hypot(tangent[0], tangent[1])
+            x[I_YAW] = math.atan2(tangent[1], tangent[0])
+            x[I_R] = curvature * speed * math.hypot(tangent[0], tangent[1])
         else:
-            x[8] = math.radians(self.spec.yaw_deg)
+            x[I_YAW] = math.radians(self.spec.yaw_deg)
         return x

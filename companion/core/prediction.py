@@ -9,10 +9,9 @@ data is, so a 30 ms old packet is treated as what it is.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
+from companion.core import fmath
 from companion.core.jit import njit
 from companion.core.state import NX
 
@@ -22,8 +21,8 @@ def forecast_into(state, age, dtau, nodes, rates):
     """nodes[i] = state + (age + i dtau) rate; rates[i] = rate."""
     phi, theta = state[6], state[7]
     q, r = state[10], state[11]
-    ct = math.cos(theta)
-    yaw_rate = (math.sin(phi) * q + math.cos(phi) * r) / ct if abs(ct) > 1e-6 else 0.0
+    ct = fmath.cos(theta)
+    yaw_rate = (fmath.sin(phi) * q + fmath.cos(phi) * r) / ct if abs(ct) > 1e-6 else 0.0
     n1 = nodes.shape[0]
     for i in range(n1):
         tau = age + i * dtau

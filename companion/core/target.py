@@ -21,14 +21,25 @@ from companion.core.jit import njit_inline
 T_SIZE = 10
 
 
+def quintic(s):
+    """10 s^3 - 15 s^4 + 6 s^5 (unclamped): the quintic smoothstep, with zero
+    rate and acceleration at s = 0 and 1. Plain arithmetic, so it runs on
+    floats and numpy arrays alike; the path's speed ramp uses it on arrays,
+    the kernels through ``smoothstep5``."""
+    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+
+
+_quintic = njit_inline(quintic)
+
+
 @njit_inline
 def smoothstep5(s):
-    """10 s^3 - 15 s^4 + 6 s^5 clamped to [0, 1]."""
+    """``quintic`` clamped to [0, 1]."""
     if s <= 0.0:
         return 0.0
     if s >= 1.0:
         return 1.0
-    return s * s * s * (10.0 + s * (-15.0 + 6.0 * s))
+    return _quintic(s)
 
 
 @njit_inline

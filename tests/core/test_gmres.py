@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from companion.core.cgmres.gmres import gmres_dense
+from companion.core.cgmres.gmres import gmres_arnoldi, gmres_begin, gmres_dense
 
 
 def test_full_gmres_equals_dense_solve(rng):
@@ -40,3 +40,27 @@ def test_gmres_stops_on_an_exact_solution(rng):
     # b is an eigenvector: one iteration is exact (a "lucky breakdown").
     assert k == 1 and res < 1e-15
     assert np.allclose(x, [1.0, 0.0, 0.0])
+
+
+def test_a_non_finite_mat_vec_is_reported_not_converged():
+    # A NaN or inf in A makes A v non-finite at the first iteration; before,
+    # the Givens rotation turned that into sn = 0 and a residual of exactly 0.
+    for bad in (np.nan, np.inf):
+        a = np.eye(4)
+        a[2, 1] = bad
+        x = np.zeros(4)
+        k, res = gmres_dense(a, np.ones(4), x, 4, 1e-12)
+        assert np.isnan(res), bad
+        # NaN * 0 is NaN, so already r0 = b - A x0 is not finite: no iteration
+        # (k = 0); an inf entry fails at the first mat-vec instead.
+        assert k <= 1
+
+
+def test_arnoldi_reports_nan_for_a_nan_mat_vec():
+    n = 5
+    V = np.zeros((3, n))
+    H = np.zeros((3, 2))
+    cs, sn, g = np.zeros(2), np.zeros(2), np.zeros(3)
+    assert gmres_begin(np.ones(n), V, g) > 0.0
+    V[1] = np.nan
+    assert np.isnan(gmres_arnoldi(0, V, H, cs, sn, g))

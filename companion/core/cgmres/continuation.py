@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 
+from companion.core import fmath
 from companion.core.cgmres.gmres import gmres_arnoldi, gmres_begin, gmres_finish
 from companion.core.cgmres.preconditioner import precond_setup, precondition_into
 from companion.core.cgmres.residual import residual_into
@@ -30,7 +31,7 @@ def norm(a):
     s = 0.0
     for i in range(a.shape[0]):
         s += a[i] * a[i]
-    return math.sqrt(s)
+    return fmath.sqrt(s)
 
 
 @njit

@@ -46,6 +46,7 @@ from companion.core.cgmres.arena import (
 )
 from companion.core.cgmres.residual import C_SIZE, Horizon, residual_into, workspace_size
 from companion.core.cgmres.update import METHOD_CGMRES, METHOD_NEWTON, step_kernel
+from companion.core.jit import HAVE_NUMBA
 from companion.core.observer import DisturbanceObserver
 from companion.core.params import HP_SIZE
 from companion.core.state import NX
@@ -122,6 +123,16 @@ class SolveStats(NamedTuple):
 
 
 _NO_OBSTACLES = np.zeros((0, 1, 3))
+
+
+def _step_quietly(*args: object) -> tuple:
+    """The plain-Python update: it computes on numpy scalars, which give NaN
+    and inf as the compiled kernel does, here without a warning each."""
+    with np.errstate(all="ignore"):
+        return step_kernel(*args)
+
+
+_step = step_kernel if HAVE_NUMBA else _step_quietly
 
 
 class Controller:
@@ -287,7 +298,7 @@ class Controller:
         if obstacles.shape[0] != self._layout.n_obstacles:
             self._regrow(obstacles.shape[0])
         lay = self._layout
-        fn, k, res, evals, nit, started, _finite = step_kernel(
+        fn, k, res, evals, nit, started, _finite = _step(
             self._method_id,
             t,
             dt,

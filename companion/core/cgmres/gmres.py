@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from companion.core import fmath
 from companion.core.jit import njit
 
 
@@ -36,7 +37,7 @@ def gmres_begin(r0, V, g):
     beta = 0.0
     for i in range(r0.shape[0]):
         beta += r0[i] * r0[i]
-    beta = math.sqrt(beta)
+    beta = fmath.sqrt(beta)
     for i in range(g.shape[0]):
         g[i] = 0.0
     g[0] = beta
@@ -64,7 +65,7 @@ def gmres_arnoldi(k, V, H, cs, sn, g):
     hn = 0.0
     for i in range(n):
         hn += w[i] * w[i]
-    hn = math.sqrt(hn)
+    hn = fmath.sqrt(hn)
     if not math.isfinite(hn):
         # A mat-vec that gave NaN or inf: the rotations below would turn the
         # NaN into sn = 0 and report a residual of 0, a false convergence.
@@ -81,7 +82,7 @@ def gmres_arnoldi(k, V, H, cs, sn, g):
         t = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
         H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
         H[j, k] = t
-    den = math.sqrt(H[k, k] * H[k, k] + hn * hn)
+    den = fmath.sqrt(H[k, k] * H[k, k] + hn * hn)
     if den > 0.0:
         cs[k] = H[k, k] / den
         sn[k] = hn / den

@@ -11,11 +11,11 @@ forecasts, read at the nodes t + i dtau(t) and (t + h) + i dtau(t + h).
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 
+from companion.core import fmath
 from companion.core.formation import GEO, geometry_rate_into
 from companion.core.jit import njit, njit_inline
 from companion.core.state import NX
@@ -40,7 +40,7 @@ def horizon_step(t, t_start, growth, dtau_final):
     ``t_start`` with rate ``growth`` towards N ``dtau_final``."""
     if growth > 0.0:
         age = max(t - t_start, 0.0)
-        return -dtau_final * math.expm1(-growth * age)
+        return -dtau_final * fmath.expm1(-growth * age)
     return dtau_final
 
 
@@ -51,7 +51,7 @@ def _forecast_at(grid, rates, have_rates, dgrid, tau, out, dout):
     the difference to the next node), so a constant-velocity forecast is
     reproduced exactly."""
     ng = grid.shape[0]
-    k = int(tau / dgrid) if dgrid > 0.0 else 0
+    k = fmath.trunc_int(tau / dgrid) if dgrid > 0.0 else 0
     k = min(max(k, 0), ng - 1)
     ds = tau - k * dgrid
     for c in range(out.shape[0]):
@@ -100,7 +100,7 @@ def shift_core(U, nb, steps):
     last = n_steps - 1
     for i in range(n_steps):
         s = i + steps
-        i0 = math.floor(s)
+        i0 = fmath.floor(s)
         if i0 >= last:
             for k in range(nb):
                 U[i * nb + k] = U[last * nb + k]

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 
+from companion.core import fmath
 from companion.core.cgmres.continuation import norm
 from companion.core.cgmres.gmres import gmres_arnoldi, gmres_begin, gmres_finish
 from companion.core.cgmres.preconditioner import precond_setup, precondition_into
@@ -34,7 +35,7 @@ def newton_solve(x0, U, tol, max_iter, k_inner, precondition, hz, kr, vecs, pre)
     it = 0
     while it < max_iter and fn > tol:
         # Inexact Newton with an Eisenstat-Walker style forcing term.
-        eta = min(0.1, math.sqrt(fn))
+        eta = min(0.1, fmath.sqrt(fn))
         hfd = 1e-7 * (1.0 + norm(U))
         if precondition:
             precond_setup(U, n_steps, sat, cfg, pre)

@@ -12,11 +12,11 @@ continuation can evaluate F at both.
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import numpy as np
 
+from companion.core import fmath
 from companion.core.dynamics import FRAME, fc_frame, frame_into, trim_into, vjp_frame
 from companion.core.formation import L_L, error_into, output_frame
 from companion.core.jit import njit, njit_inline
@@ -240,6 +240,6 @@ def initial_guess_into(U, n_steps, sat, cfg, ref):
             if sat:
                 lo, hi = cfg[C_UMIN + j], cfg[C_UMAX + j]
                 z = (min(max(ref[j], lo), hi) - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
-                v = math.sqrt(max(1.0 - z * z, 1e-6))
+                v = fmath.sqrt(max(1.0 - z * z, 1e-6))
                 U[i * nb + 4 + j] = v
                 U[i * nb + 8 + j] = cfg[C_RV] / (2.0 * v)

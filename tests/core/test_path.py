@@ -1,0 +1,59 @@
+"""The virtual leader against the analytic path: a straight leg and a rounded corner."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.core.path import PathSpec, VirtualLeader
+from companion.core.state import I_R, I_YAW, POS, VEL
+
+SPEED, RAMP = 2.0, 5.0
+
+
+def test_straight_leg_follows_the_ramped_speed_profile():
+    vl = VirtualLeader(PathSpec(((0.0, 0.0, -5.0), (100.0, 0.0, -5.0)), speed_mps=SPEED, ramp_s=RAMP))
+    # 100 m: two half-ramps (5 m each, the quintic's mean is 1/2) and 45 s at 2 m/s.
+    assert vl.duration_s == pytest.approx(100.0 / SPEED + RAMP, abs=1e-12)
+    start, end = vl.state(0.0), vl.state(vl.duration_s + 1.0)
+    # The speed is the mean over a 10 ms grid interval: at rest's edge about
+    # v 10 (dt / ramp)^3 / 4 = 8e-8 m/s.
+    assert np.allclose(start[POS], [0.0, 0.0, -5.0], atol=1e-12) and np.allclose(start[VEL], 0.0, atol=1e-6)
+    assert np.allclose(end[POS], [100.0, 0.0, -5.0], atol=1e-9) and np.allclose(end[VEL], 0.0, atol=1e-6)
+    for t in (10.0, 20.0, 40.0):
+        x = vl.state(t)
+        # At cruise, s(t) = v (t - ramp / 2). The timing is the trapezoid rule
+        # on a 10 ms grid of a smooth profile: error ~ v dt^2, well below 1 mm.
+        assert x[0] == pytest.approx(SPEED * (t - RAMP / 2), abs=1e-3)
+        assert np.allclose(x[1:3], [0.0, -5.0], atol=1e-12)
+        assert np.allclose(x[VEL], [SPEED, 0.0, 0.0], atol=1e-3)
+        assert x[I_YAW] == 0.0 and x[I_R] == 0.0
+    # Halfway up the ramp the speed is v * smoothstep(1/2) = v / 2. The
+    # speed is a grid interval's mean placed at the interval's end, half an
+    # interval late: v S'(1/2) / ramp * dt / 2 = 3.75e-3 m/s low here.
+    assert np.linalg.norm(vl.state(RAMP / 2)[VEL]) == pytest.approx(SPEED / 2, abs=4e-3)
+
+
+def test_rounded_corner_is_a_circle_flown_at_yaw_rate_v_over_r():
+    r = 10.0
+    vl = VirtualLeader(PathSpec(((0.0, 0.0, -5.0), (50.0, 0.0, -5.0), (50.0, 50.0, -5.0)), SPEED, r, RAMP))
+    # A 90 deg turn north -> east: the arc joins (40, 0) to (50, 10) about (40, 10).
+    assert vl.length_m == pytest.approx(40.0 + 0.5 * math.pi * r + 40.0, abs=1e-12)
+    times = np.linspace(0.0, vl.duration_s, 2001)
+    xs = vl.states(times)
+    center = np.array([40.0, 10.0])
+    on_arc = (xs[:, 0] > 40.0 + 1e-9) & (xs[:, 1] < 10.0 - 1e-9)
+    assert on_arc.sum() > 50
+    for x in xs[on_arc]:
+        assert np.linalg.norm(x[:2] - center) == pytest.approx(r, abs=1e-9)
+        speed = np.linalg.norm(x[VEL])
+        assert x[I_R] == pytest.approx(speed / r, rel=1e-9)  # turning to starboard: yaw increases
+        assert x[I_YAW] == pytest.approx(math.atan2(x[4], x[3]), abs=1e-9)  # heading along the velocity
+    first, second = xs[xs[:, 0] <= 40.0], xs[xs[:, 1] >= 10.0]
+    assert np.allclose(first[:, 1], 0.0, atol=1e-12) and np.allclose(first[:, I_YAW], 0.0)
+    assert np.allclose(second[:, 0], 50.0, atol=1e-9) and np.allclose(second[:, I_YAW], math.pi / 2, atol=1e-12)
+    # The vectorized forecast and the single state agree.
+    for k in (0, 700, 1000, 1500, 2000):
+        assert np.allclose(xs[k], vl.state(times[k]), atol=1e-9)
