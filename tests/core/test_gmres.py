@@ -49,7 +49,8 @@ def test_a_non_finite_mat_vec_is_reported_not_converged():
         a = np.eye(4)
         a[2, 1] = bad
         x = np.zeros(4)
-        k, res = gmres_dense(a, np.ones(4), x, 4, 1e-12)
+        with np.errstate(invalid="ignore"):
+            k, res = gmres_dense(a, np.ones(4), x, 4, 1e-12)
         assert np.isnan(res), bad
         # NaN * 0 is NaN, so already r0 = b - A x0 is not finite: no iteration
         # (k = 0); an inf entry fails at the first mat-vec instead.

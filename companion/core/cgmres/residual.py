@@ -41,19 +41,36 @@ class Horizon(NamedTuple):
     ws: np.ndarray  # scratch of ``workspace_size(n_steps)``
 
 
-# Layout of the packed problem array ``cfg``.
-C_Q = 0  # Q, 4x4 row-major
-C_R = 16  # R, 4x4
-C_P = 32  # P, 4x4
-C_UMIN = 48  # input lower bounds (4)
-C_UMAX = 52  # input upper bounds (4)
-C_RV = 56  # dummy-input weight r_v
-C_WC = 57  # collision weight w_c
-C_RS = 58  # collision radius r_s [m]
-C_W = 59  # state regularization weights, diagonal over x (12)
-C_WN = 71  # terminal multiple of the state regularization
-C_YAWREL = 72  # 1: the yaw output is relative to the leader's
-C_SIZE = 73
+# The packed problem array ``cfg`` (``OCP.cfg``), declared once: (name, length).
+CFG_FIELDS = (
+    ("Q", 16),  # Q, 4x4 row-major
+    ("R", 16),  # R, 4x4
+    ("P", 16),  # P, 4x4
+    ("UMIN", 4),  # input lower bounds
+    ("UMAX", 4),  # input upper bounds
+    ("RV", 1),  # dummy-input weight r_v
+    ("WC", 1),  # collision weight w_c
+    ("RS", 1),  # collision radius r_s [m]
+    ("W", NX),  # state regularization weights, diagonal over x
+    ("WN", 1),  # terminal multiple of the state regularization
+    ("YAWREL", 1),  # 1: the yaw output is relative to the leader's
+)
+CFG_OFFSETS: dict[str, int] = {}
+C_SIZE = 0
+for _name, _length in CFG_FIELDS:
+    CFG_OFFSETS[_name] = C_SIZE
+    C_SIZE += _length
+C_Q = CFG_OFFSETS["Q"]
+C_R = CFG_OFFSETS["R"]
+C_P = CFG_OFFSETS["P"]
+C_UMIN = CFG_OFFSETS["UMIN"]
+C_UMAX = CFG_OFFSETS["UMAX"]
+C_RV = CFG_OFFSETS["RV"]
+C_WC = CFG_OFFSETS["WC"]
+C_RS = CFG_OFFSETS["RS"]
+C_W = CFG_OFFSETS["W"]
+C_WN = CFG_OFFSETS["WN"]
+C_YAWREL = CFG_OFFSETS["YAWREL"]
 
 # Scratch needed by one residual evaluation beyond the (N+1) x 12 states.
 _SCRATCH = 12 + 12 + 4 + 4 + 4 + 4 + 24 + 12
