@@ -29,9 +29,12 @@ SCRIPT = textwrap.dedent(
     from companion.core.state import RATE
 
     out = {"numba": HAVE_NUMBA}
-    odd = [float("nan"), float("inf"), -float("inf"), 1e300, -1e19, 3.5, -7.0]
-    out["wrap_angle"] = [repr(wrap_angle(a)) for a in odd]
-    out["sincos"] = [[repr(v) for v in sincos(a)] for a in odd]
+    # NaN and inf, and ordinary angles. (Beyond about 1e15 rad the compiled
+    # code's fused multiply-add keeps bits the fallback rounds away: both
+    # answers are then noise of the size of an ulp of the angle.)
+    odd = [float("nan"), float("inf"), -float("inf"), 3.5, -7.0, 1000.25]
+    out["wrap_angle"] = [repr(float(wrap_angle(a))) for a in odd]
+    out["sincos"] = [[repr(float(v)) for v in sincos(a)] for a in odd + [1e300, -1e19]]
 
     params = load_heli_params()
     lead = np.zeros(12)
@@ -42,7 +45,7 @@ SCRIPT = textwrap.dedent(
         rows = []
         for t in times:
             u, st = ctl.update(t, x, nodes, 0.01)
-            rows.append([st.ok, repr(st.f_norm), repr(st.gmres_residual), [repr(v) for v in u]])
+            rows.append([st.ok, repr(float(st.f_norm)), repr(float(st.gmres_residual)), [repr(float(v)) for v in u]])
         return rows
     spin = np.zeros(12)
     spin[RATE] = 50.0  # the horizon's rollout overflows once the horizon has grown
