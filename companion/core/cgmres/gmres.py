@@ -8,9 +8,9 @@ The caller writes ``A V[k]`` into ``V[k+1]`` between the pieces::
         V[k + 1] = A @ V[k]            # any mat-vec: dense, forward-difference
         res = gmres_arnoldi(k, V, H, cs, sn, g)
         k += 1
-        if res <= tol * beta:
+        if res <= tol * beta or not math.isfinite(res):
             break
-    gmres_finish(k, V, H, g, y, x)    # x += V[:k]^T y
+    gmres_finish(k, V, H, g, y, x)    # x += V[:k]^T y (NaN if res is NaN)
 
 This keeps the Krylov method generic (tested against a dense solve) while
 the controllers inline their own mat-vec into one compiled kernel; numba
@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from companion.core import fmath
 from companion.core.jit import njit
 
 
@@ -36,7 +37,7 @@ def gmres_begin(r0, V, g):
     beta = 0.0
     for i in range(r0.shape[0]):
         beta += r0[i] * r0[i]
-    beta = math.sqrt(beta)
+    beta = fmath.sqrt(beta)
     for i in range(g.shape[0]):
         g[i] = 0.0
     g[0] = beta
@@ -50,7 +51,8 @@ def gmres_begin(r0, V, g):
 @njit
 def gmres_arnoldi(k, V, H, cs, sn, g):
     """Orthonormalize V[k+1] (= A V[k]) and update the rotations; returns the
-    residual norm of the least-squares problem after k + 1 iterations."""
+    residual norm of the least-squares problem after k + 1 iterations, NaN
+    when the mat-vec was not finite (the caller must stop then)."""
     n = V.shape[1]
     w = V[k + 1]
     for j in range(k + 1):
@@ -63,7 +65,14 @@ def gmres_arnoldi(k, V, H, cs, sn, g):
     hn = 0.0
     for i in range(n):
         hn += w[i] * w[i]
-    hn = math.sqrt(hn)
+    hn = fmath.sqrt(hn)
+    if not math.isfinite(hn):
+        # A mat-vec that gave NaN or inf: the rotations below would turn the
+        # NaN into sn = 0 and report a residual of 0, a false convergence.
+        H[k + 1, k] = math.nan
+        g[k] = math.nan
+        g[k + 1] = math.nan
+        return math.nan
     H[k + 1, k] = hn
     if hn > 0.0:
         inv = 1.0 / hn
@@ -73,7 +82,7 @@ def gmres_arnoldi(k, V, H, cs, sn, g):
         t = cs[j] * H[j, k] + sn[j] * H[j + 1, k]
         H[j + 1, k] = -sn[j] * H[j, k] + cs[j] * H[j + 1, k]
         H[j, k] = t
-    den = math.sqrt(H[k, k] * H[k, k] + hn * hn)
+    den = fmath.sqrt(H[k, k] * H[k, k] + hn * hn)
     if den > 0.0:
         cs[k] = H[k, k] / den
         sn[k] = hn / den
@@ -120,7 +129,7 @@ def gmres_dense(A, b, x, k_max, tol):
         V[k + 1] = A @ V[k]
         res = gmres_arnoldi(k, V, H, cs, sn, g)
         k += 1
-        if res <= tol * beta:
+        if res <= tol * beta or not math.isfinite(res):
             break
     gmres_finish(k, V, H, g, y, x)
     return k, res
