@@ -2,7 +2,7 @@
 
     heliform-companion --sysid 1 --role leader --group 1,2
     heliform-companion --sysid 2 --scheme l-alpha --leader 1 --params 4,180,0,0 --group 1,2
-    heliform-companion bench                      # the controller's cost per update
+    heliform-companion prepare                    # compile the kernels once, time them
 
 Defaults: the vehicle at udpout:127.0.0.1:(14560 + SYSID) (the SITL's
 port), the formation network on udpin:127.0.0.1:(14700 + SYSID); ``--group``
@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="heliform-companion",
         description="Fly one helicopter of a formation with the C/GMRES NMPC over MAVLink.",
-        epilog="'heliform-companion bench' measures the controller.",
+        epilog="'heliform-companion prepare' compiles the controller's kernels once and times them.",
     )
     ap.add_argument("--sysid", type=int, required=True, help="this helicopter's MAVLink system id (1..250)")
     ap.add_argument("--vehicle", metavar="ADDR", help="the autopilot (default udpout:127.0.0.1:(14560 + SYSID))")
@@ -104,9 +104,14 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["bench"]:
-        from benchmarks.controller import main as bench_main
-
-        return bench_main(argv[1:])
+        print(
+            "heliform-companion: 'bench' is gone; the controller bench is 'python benchmarks/controller.py' "
+            "in a source checkout ('heliform-companion prepare' times the controller on this machine)",
+            file=sys.stderr,
+        )
+        return 2
+    if argv[:1] == ["prepare"]:
+        return _prepare(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     from companion.config.loader import ConfigError
@@ -118,7 +123,7 @@ def _main(argv: list[str] | None = None) -> int:
         parser.error(f"--sysid {args.sysid}: must be 1..250")
     try:
         from companion.config.scenario import load_scenario
-        from companion.node.process import Companion, CompanionOptions
+        from companion.node.process import Companion, CompanionOptions, open_sockets
 
         vehicle = parse_address(args.vehicle or f"udpout:127.0.0.1:{14560 + args.sysid}")
         listen = parse_address(args.listen or f"udpin:127.0.0.1:{NETWORK_BASE_PORT + args.sysid}")
@@ -150,10 +155,12 @@ def _main(argv: list[str] | None = None) -> int:
             known_sysids=tuple(sorted(known)),
             signing=signing_from_args(args),
         )
-        companion = Companion(options)
+        # The sockets first: a busy port ends here, before a minute of loading.
+        vehicle_sock, net_sock = open_sockets(options)
     except (ConfigError, AddressError, KeyFileError, RoleError, ValueError) as exc:
         print(f"heliform-companion: {exc}", file=sys.stderr)
         return 2
+    companion = Companion(options, vehicle_sock, net_sock)
 
     def _stop(signum, frame):
         companion.stop()
@@ -167,11 +174,82 @@ def _main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     try:
-        companion.run(args.duration)
+        companion.warmup_s = _load_kernels(companion)
+        if not companion.stopped:
+            print(
+                f"heliform-companion {args.sysid}: ready ({companion.warmup_s:.1f} s to load the kernels)", flush=True
+            )
+            companion.run(args.duration)
     finally:
         if args.summary:
             companion.write_summary(args.summary)
         companion.close()
+    return 0
+
+
+def _load_kernels(companion) -> float:
+    """Load (or compile) the controller's kernels while a background thread
+    tells the network that this companion is alive and booting; returns
+    the seconds it took."""
+    import time
+
+    from companion.core.warmup import warm_up
+    from companion.node.control_step import exercise
+    from companion.node.readiness import Loading
+
+    t0 = time.perf_counter()
+    sc = companion.o.scenario
+    with Loading(companion.net):
+        warm_up(sc.params, sc.controller, companion.period)
+        exercise(sc.params, sc.controller, companion.period, companion.step.path)
+    return time.perf_counter() - t0
+
+
+def _prepare(argv: list[str]) -> int:
+    """``heliform-companion prepare``: compile the kernels into the cache and time them."""
+    ap = argparse.ArgumentParser(
+        prog="heliform-companion prepare",
+        description="Compile the controller's kernels into the numba cache (for boards where the first start "
+        "would otherwise take minutes) and time a few hundred updates of each scheme.",
+    )
+    ap.add_argument("--config", metavar="FILE", help="scenario whose controller settings to compile for")
+    ap.add_argument("--updates", type=int, default=300, metavar="N", help="updates to time per scheme (default 300)")
+    args = ap.parse_args(argv)
+    if args.updates < 1:
+        ap.error(f"--updates {args.updates}: must be >= 1")
+    import time
+
+    import numpy as np
+
+    from companion.config.loader import ConfigError
+    from companion.config.scenario import load_scenario
+    from companion.core import jit
+    from companion.core.path import VirtualLeader
+    from companion.core.warmup import warm_up
+    from companion.node.control_step import exercise, sample_steps, time_updates
+
+    try:
+        sc = load_scenario(args.config)
+    except (ConfigError, ValueError) as exc:
+        print(f"heliform-companion: {exc}", file=sys.stderr)
+        return 2
+    period = 1.0 / sc.control_rate_hz
+    path = VirtualLeader(sc.path) if sc.path is not None else None
+    where = jit.cache_dir() if jit.HAVE_NUMBA else None
+    print(f"heliform-companion: {jit.backend()}; kernel cache {where if where else '(none: plain Python)'}", flush=True)
+    if jit.HAVE_NUMBA and not jit.cache_is_warm():
+        print("heliform-companion: compiling controller kernels (first run only, about a minute)", flush=True)
+    t0 = time.perf_counter()
+    warm_up(sc.params, sc.controller, period)
+    exercise(sc.params, sc.controller, period, path)
+    print(f"heliform-companion: kernels ready in {time.perf_counter() - t0:.1f} s", flush=True)
+    print(
+        f"update time, {args.updates} updates per scheme (N_t = {sc.controller.horizon_steps}, k_max = "
+        f"{sc.controller.k_max}; the control period is {period * 1e6:.0f} us):"
+    )
+    for name, step, x, inputs in sample_steps(sc.params, sc.controller, period, path):
+        us = time_updates(step, x, inputs, args.updates)
+        print(f"  {name:8s} median {np.median(us):8.0f} us   p99 {np.percentile(us, 99):8.0f} us")
     return 0
 
 

@@ -1,0 +1,254 @@
+"""One control step: the state and the leaders' data in, a rotor command out.
+
+No sockets and no clock: the simulated time ``t`` (the vehicle's) comes in
+with the state, so a lockstep flight computes the same numbers whatever its
+wall-clock timing. The leaders are forecast over the horizon (constant
+velocity and yaw rate, shifted by the data's age) or, for the group leader,
+the path is sampled.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.design import ControllerConfig, make_controller
+from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
+from companion.core.params import HeliParams
+from companion.core.path import VirtualLeader
+from companion.core.prediction import constant_velocity_forecast
+from companion.core.state import NX
+from companion.core.target import FormationTarget
+from companion.mav.protocol import Role
+
+
+@dataclass
+class LeaderData:
+    """A peer's last state: its vehicle's time [µs] and the state."""
+
+    t_us: int
+    x: np.ndarray
+
+
+@dataclass(frozen=True)
+class LeaderInputs:
+    """The leaders over the horizon: nodes and rates (n, N+1, 12), ages [s]."""
+
+    nodes: np.ndarray
+    rates: np.ndarray
+    ages: tuple[float, ...]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """An update's input u [N m, N m, N, N] and statistics; ``error`` is the
+    exception's text when the controller raised (then ``stats`` is None)."""
+
+    u: np.ndarray
+    stats: object | None
+    error: str | None = None
+
+
+class ControlStep:
+    """The controller of the role flown, and what one update needs."""
+
+    def __init__(
+        self,
+        params: HeliParams,
+        config: ControllerConfig,
+        period_s: float,
+        path: VirtualLeader | None,
+        leader_timeout_s: float = 0.5,
+    ) -> None:
+        self.params = params
+        self.config = config
+        self.period = period_s
+        self.path = path
+        self.leader_timeout_s = leader_timeout_s
+        self.controller = None
+        self.role: Role | None = None
+        self.role_t0 = 0.0  # the path's time origin for TRACK
+        self.last_update_t: float | None = None
+        self.last_stats = None
+        self.last_error = np.full(4, math.nan)
+        self.ages: tuple[float, ...] = ()
+        self.u_trim = params.hover_input.copy()
+
+    # ------------------------------------------------------------ roles
+
+    def set_role(self, role: Role, t: float, x: np.ndarray | None, leaders: dict[int, LeaderData]) -> None:
+        """Fly ``role`` from simulated time ``t``; a transition moves the
+        desired values smoothly from those flown (same scheme and leaders)
+        or from the geometry measured now (a new scheme or new leaders)."""
+        desired = np.array(role.desired, dtype=float)
+        sep = None
+        if role.scheme == L_L:
+            a, b = (leaders.get(s) for s in role.leaders)
+            if a is not None and b is not None:
+                sep = float(np.linalg.norm(a.x[:3] - b.x[:3]))
+        old = self.role
+        if self.controller is not None and old is not None and (role.scheme, role.leaders) == (old.scheme, old.leaders):
+            target = self.controller.target.transition_to(desired, t, role.transition_s)
+            problem = make_controller(self.params, self.config, role.scheme, desired, sep).ocp
+            self.controller.set_problem(problem, target)
+        else:
+            self.controller = make_controller(self.params, self.config, role.scheme, desired, sep)
+            if role.scheme == TRACK:
+                self.role_t0 = t if x is not None else 0.0
+            start = self.measure(role, x, leaders) if role.transition_s > 0 else None
+            if start is not None:
+                # A new scheme or new leaders: from the geometry flown now,
+                # measured in the new scheme, to the new desired values.
+                target = FormationTarget(role.scheme, desired, start=start, t_start=t, duration=role.transition_s)
+                self.controller.set_target(target)
+        self.role = role
+
+    def measure(self, role: Role, x: np.ndarray | None, leaders: dict[int, LeaderData]) -> np.ndarray | None:
+        """The role's outputs at state ``x`` and the leaders' data, if known."""
+        if x is None or role.scheme == TRACK:
+            return None
+        data = [leaders.get(s) for s in role.leaders]
+        if any(d is None for d in data):
+            return None
+        y, _ = formation_output(role.scheme, x, np.array([d.x for d in data]), self.params, self.config.yaw_relative)
+        return y
+
+    # ------------------------------------------------------------ leaders
+
+    def leader_inputs(self, t: float, leaders: dict[int, LeaderData]) -> LeaderInputs | None:
+        """The role's leaders over the horizon at time ``t``, or None if any
+        is missing or older than the leader timeout (simulated seconds)."""
+        ocp = self.controller.ocp
+        n_steps, dtau = ocp.n_steps, ocp.dtau
+        if self.role.scheme == TRACK:
+            tp = t - self.role_t0
+            nodes = self.path.states(tp + dtau * np.arange(n_steps + 1))[None]
+            rates = np.zeros_like(nodes)
+            rates[0, :, 0:3] = nodes[0, :, 3:6]
+            rates[0, :, 8] = nodes[0, :, 11]
+            return LeaderInputs(nodes, rates, (0.0,))
+        states, ages = [], []
+        for s in self.role.leaders:
+            d = leaders.get(s)
+            if d is None:
+                return None
+            age = t - d.t_us * 1e-6
+            if age > self.leader_timeout_s:
+                return None
+            states.append(d.x)
+            ages.append(max(age, 0.0))
+        nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
+        return LeaderInputs(nodes, rates, tuple(ages))
+
+    def obstacles(self, t: float, own_sysid: int, peers: dict[int, LeaderData]) -> np.ndarray | None:
+        """Every peer heard in the last second, forecast (collision avoidance)."""
+        if self.config.collision_weight <= 0:
+            return None
+        others = [d for s, d in sorted(peers.items()) if s != own_sysid and t - d.t_us * 1e-6 <= 1.0]
+        if not others:
+            return None
+        ocp = self.controller.ocp
+        ages = np.array([max(t - d.t_us * 1e-6, 0.0) for d in others])
+        nodes, _ = constant_velocity_forecast(np.array([d.x for d in others]), ocp.n_steps, ocp.dtau, ages)
+        return np.ascontiguousarray(nodes[:, :, :3])
+
+    # ------------------------------------------------------------ the update
+
+    def dt_since_last(self, t: float) -> float:
+        """The step of the continuation since the last update.
+
+        After lost states or a stalled process the step since the last update
+        is longer; the continuation U += dt dU contracts F by (1 - zeta dt)
+        (Eq. (28) discretized), which overshoots beyond zeta dt = 1 and
+        diverges beyond 2: a 0.2 s gap in a transient took |F| past 1e5. One
+        step of 1/zeta removes the whole residual, so none needs more (nor
+        more than the control period, where that is the longer). The
+        disturbance observer, which takes the same dt, then reads one longer
+        interval's velocity change as a larger acceleration, of which it
+        takes dt / its time constant (5 %) into its estimate: small, clamped."""
+        dt = self.period if self.last_update_t is None else max(t - self.last_update_t, 1e-4)
+        return min(dt, max(self.period, 1.0 / self.config.zeta))
+
+    def update(self, t: float, x: np.ndarray, inputs: LeaderInputs, obstacles: np.ndarray | None) -> StepResult:
+        """One controller update at simulated time ``t``. Any exception of
+        the controller (numba's or the plain-Python fallback's) comes back
+        as ``error``, never raised: the companion holds and keeps running."""
+        try:
+            u, stats = self.controller.update(
+                t, x, inputs.nodes, self.dt_since_last(t), leader_rates=inputs.rates, obstacles=obstacles
+            )
+        except Exception as exc:
+            return StepResult(self.u_trim, None, f"{type(exc).__name__}: {exc}")
+        self.last_update_t = t
+        self.last_stats = stats
+        self.ages = inputs.ages
+        return StepResult(u, stats)
+
+    def track_error(self, t: float, x: np.ndarray, inputs: LeaderInputs) -> None:
+        """The formation error now (for the status report)."""
+        y, _ = formation_output(self.role.scheme, x, inputs.nodes[:, 0], self.params, self.config.yaw_relative)
+        e = np.empty(4)
+        error_into(self.role.scheme, y, self.controller.target.at(t), e)
+        self.last_error = e
+
+    def reset(self) -> None:
+        """Forget the solution (a re-init or a rejoin): the next update starts again."""
+        if self.controller is not None:
+            self.controller.reset()
+        self.last_update_t = None
+
+    def desired(self, t: float) -> np.ndarray:
+        return self.controller.target.at(t) if self.controller is not None else np.full(4, math.nan)
+
+
+def sample_steps(
+    params: HeliParams, config: ControllerConfig, period_s: float, path: VirtualLeader | None
+) -> list[tuple[str, ControlStep, np.ndarray, LeaderInputs]]:
+    """(scheme name, step, state, leader inputs) of every scheme, on a
+    helicopter hovering 4 m from its leaders: what ``exercise`` runs
+    once before a companion answers as ready, and what ``prepare`` times."""
+    x = np.zeros(NX)
+    x[2] = -10.0
+    leaders = {101: LeaderData(0, x.copy()), 102: LeaderData(0, x.copy())}
+    leaders[101].x[0] += 4.0
+    leaders[102].x[0] += 2.0
+    leaders[102].x[1] += 3.5
+    roles = [
+        ("l-alpha", Role(L_ALPHA, (101,), (4.0, math.pi, 0.0, 0.0))),
+        ("l-l", Role(L_L, (101, 102), (4.0, 4.0, math.pi / 2, 0.0))),
+    ]
+    if path is not None:
+        roles.insert(0, ("track", Role(TRACK, (), (0.0, 0.0, 0.0, 0.0))))
+    out = []
+    for name, role in roles:
+        step = ControlStep(params, config, period_s, path)
+        step.set_role(role, 0.0, x, leaders)
+        inputs = step.leader_inputs(0.0, leaders)
+        out.append((name, step, x, inputs))
+    return out
+
+
+def exercise(params: HeliParams, config: ControllerConfig, period_s: float, path: VirtualLeader | None) -> None:
+    """One step of every scheme through everything the loop calls (the
+    forecast, the update, the formation error), so that no kernel is first
+    loaded (or compiled) in the middle of a flight."""
+    for _name, step, x, inputs in sample_steps(params, config, period_s, path):
+        step.update(0.0, x, inputs, None)
+        step.track_error(0.0, x, inputs)
+        step.leader_inputs(period_s, {101: LeaderData(0, x), 102: LeaderData(0, x)})
+
+
+def time_updates(step: ControlStep, x: np.ndarray, inputs: LeaderInputs, n: int) -> np.ndarray:
+    """Wall µs of ``n`` successive updates from ``x`` (what ``prepare`` shows)."""
+    out = np.empty(n)
+    for i in range(n):
+        t0 = time.perf_counter()
+        step.update(i * step.period, x, inputs, None)
+        out[i] = (time.perf_counter() - t0) * 1e6
+    return out
+
+
+__all__ = ["ControlStep", "LeaderData", "LeaderInputs", "StepResult", "exercise", "sample_steps", "time_updates"]

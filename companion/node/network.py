@@ -1,0 +1,222 @@
+"""The formation network: peers' states in, ours out (the socket is handed in).
+
+One UDP socket carries it all: the peers' ODOMETRY (each companion publishes
+its state at the control rate to whoever subscribed with
+SET_MESSAGE_INTERVAL), heartbeats, the ground station's role commands, and
+our status to every ``--network`` entry and every ground station heard.
+
+Wall time (``now``) only keeps liveness here: when to renew a subscription,
+when a subscriber or a ground station has gone. What the numerics use -- a
+peer's state and its time stamp -- is data, never a clock.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from collections import Counter
+from collections.abc import Iterable
+
+import numpy as np
+
+from companion.mav.codec import Codec, mav
+from companion.mav.link import Address
+from companion.mav.protocol import COMPANION_COMPID, ROLE_COMMAND, ack, odometry_to_state, state_to_odometry
+from companion.node.control_step import LeaderData
+
+GCS_TIMEOUT_S = 5.0  # MAVProxy and QGC send heartbeats at 1 Hz
+SUBSCRIBE_EVERY_S = 1.0  # a subscription is renewed this often ...
+SUBSCRIPTION_S = 5.0  # ... and lapses this long after the last ask
+MAX_DATAGRAMS_PER_PUMP = 256  # a flood cannot stall a step
+
+
+class FormationNetwork:
+    """Peers' states (``peers``), their addresses, our subscribers, and the
+    ground stations heard. ``receive`` returns the commands addressed to the
+    companion itself (roles, requests) for its caller to answer."""
+
+    def __init__(
+        self, sock: socket.socket, codec: Codec, sysid: int, network: Iterable[Address], period_s: float
+    ) -> None:
+        self.sock = sock
+        self.codec = codec
+        self.sysid = sysid
+        self.network = [a.sockaddr for a in network]
+        self.period = period_s
+        self.counters: Counter[str] = Counter()
+        self.peers: dict[int, LeaderData] = {}  # the last state of every peer heard, by system id
+        self.peer_heard: dict[int, float] = {}  # wall time of any valid frame from a peer companion
+        self.peer_addr: dict[int, tuple[str, int]] = {}  # companions heard, by system id
+        self.known: set[int] = set()  # system ids heard publishing a state
+        self.gcs_addrs: dict[tuple[str, int], float] = {}  # ground stations heard, until silent GCS_TIMEOUT_S
+        self.gcs_network: set[tuple[str, int]] = set()  # addresses that turned out to be ground stations
+        self.subscribers: dict[tuple[str, int], float] = {}  # who asked for our state stream, until when
+        self.own: tuple[np.ndarray, int] | None = None  # our last state and its time [µs]
+        self.next_subscribe = 0.0
+
+    # ------------------------------------------------------------ sending
+
+    def send(self, msg, addr: tuple[str, int]) -> None:
+        self.send_bytes(self.codec.encode(msg), addr)
+
+    def send_bytes(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self.sock.sendto(data, addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def broadcast(self, data: bytes, ground_only: bool = False) -> None:
+        """To every --network entry and every ground station heard. With
+        ``ground_only`` (status, texts) not to entries known to be other
+        companions: a follower gets its leaders' states by subscription, and
+        5 Hz of status to every peer would make the group's traffic grow as
+        N^2 (the 48-helicopter benchmark decoded ~4,700 status messages per
+        second per companion before this)."""
+        peers = set(self.peer_addr.values()) - self.gcs_network if ground_only else set()
+        sent = set()
+        for a in self.network + list(self.gcs_addrs):
+            if a in sent or a in peers:
+                continue
+            sent.add(a)
+            self.send_bytes(data, a)
+
+    def text(self, severity: int, text: str, addr: tuple[str, int] | None = None) -> None:
+        """A STATUSTEXT to the ground (MAVLink carries 50 characters)."""
+        msg = mav.MAVLink_statustext_message(severity, text[:50].encode())
+        if addr is not None:
+            self.send(msg, addr)
+        self.broadcast(self.codec.encode(msg), ground_only=True)
+
+    def publish(self, x: np.ndarray, t_us: int, now: float) -> None:
+        """Our state at the control rate, to whoever subscribed to it (its
+        followers, neighbours for collision avoidance, a curious ground
+        station) with SET_MESSAGE_INTERVAL for ODOMETRY."""
+        self.own = (x, t_us)
+        data = self.codec.encode(state_to_odometry(x, t_us))
+        for addr, until in list(self.subscribers.items()):
+            if now > until:
+                del self.subscribers[addr]
+                continue
+            self.send_bytes(data, addr)
+
+    def subscribe(self, wanted: set[int], now: float, force: bool = False) -> None:
+        """Ask each peer in ``wanted`` for its state stream; renewed every
+        second, it lapses 5 s after the last ask. ``force``: now, whenever
+        the last ask was (a peer just heard for the first time)."""
+        if not wanted or (now < self.next_subscribe and not force):
+            return
+        self.next_subscribe = now + SUBSCRIBE_EVERY_S
+        for sysid in sorted(wanted):
+            addr = self.peer_addr.get(sysid)
+            if addr is not None:
+                self.send(
+                    mav.MAVLink_command_long_message(
+                        sysid,
+                        COMPANION_COMPID,
+                        mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        0,
+                        mav.MAVLINK_MSG_ID_ODOMETRY,
+                        self.period * 1e6,
+                        0,
+                        0,
+                        0,
+                        0,
+                        0,
+                    ),
+                    addr,
+                )
+
+    def expire(self, now: float) -> None:
+        """Forget ground stations that went away (every 'heliform-gcs status' is a new port)."""
+        for a in [a for a, heard in self.gcs_addrs.items() if now - heard > GCS_TIMEOUT_S]:
+            del self.gcs_addrs[a]
+
+    # ------------------------------------------------------------ receiving
+
+    def drain(self, now: float) -> list[tuple[object, tuple[str, int]]]:
+        """Every datagram waiting on the socket; returns what ``receive`` returns."""
+        out = []
+        for _ in range(MAX_DATAGRAMS_PER_PUMP):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ICMP port unreachable from a peer that left
+                self.counters["rx_errors"] += 1
+                break
+            out += self.receive(data, addr, now)
+        return out
+
+    def receive(self, data: bytes, addr: tuple[str, int], now: float) -> list[tuple[object, tuple[str, int]]]:
+        """Handle one datagram: peers' states, subscriptions, ground-station
+        heartbeats. Returns the (message, address) of the role commands and
+        of the commands for this companion that the network does not answer
+        itself, for the caller."""
+        out = []
+        for m in self.codec.decode(data):
+            src = m.get_srcSystem()
+            kind = m.get_type()
+            if kind == "ODOMETRY":
+                if src == self.sysid:
+                    continue
+                x = odometry_to_state(m)
+                if x is None:
+                    self.counters["rejected_peer_state"] += 1
+                    continue
+                prev = self.peers.get(src)
+                if prev is None or m.time_usec > prev.t_us:
+                    self.peers[src] = LeaderData(int(m.time_usec), x)
+                self.known.add(src)
+            # A peer's address is learnt from a frame that was used, not from any valid one.
+            if m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
+                self.peer_heard[src] = now
+                if src not in self.peer_addr:
+                    self.peer_addr[src] = addr
+                    self.next_subscribe = 0.0
+            if kind == "COMMAND_LONG":
+                if m.command == ROLE_COMMAND:
+                    self.ground_station(addr, now)
+                    out.append((m, addr))
+                elif m.target_system == self.sysid and m.target_component == COMPANION_COMPID:
+                    if m.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+                        self._interval(m, addr, now)
+                    else:
+                        out.append((m, addr))
+                elif (
+                    m.command == mav.MAV_CMD_REQUEST_MESSAGE
+                    and m.target_system in (0, self.sysid)
+                    and m.target_component in (0, COMPANION_COMPID)
+                ):
+                    out.append((m, addr))  # a readiness probe may be broadcast
+            elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
+                self.ground_station(addr, now)
+        return out
+
+    def ground_station(self, addr: tuple[str, int], now: float) -> None:
+        self.gcs_addrs[addr] = now
+        self.gcs_network.add(addr)
+
+    def _interval(self, m, addr: tuple[str, int], now: float) -> None:
+        src, comp = m.get_srcSystem(), m.get_srcComponent()
+        if int(m.param1) != mav.MAVLINK_MSG_ID_ODOMETRY:
+            self.send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, comp), addr)
+            return
+        if m.param2 < 0:
+            self.subscribers.pop(addr, None)
+        else:
+            fresh = addr not in self.subscribers
+            self.subscribers[addr] = now + SUBSCRIPTION_S
+            if fresh and self.own is not None:
+                # A new follower gets the current state at once (lockstep: it may be
+                # waiting for it), encoded anew: with signing, the same bytes again
+                # would be a replay to a follower that had them before its lapse.
+                x, t_us = self.own
+                self.send(state_to_odometry(x, t_us), addr)
+        self.send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, src, comp), addr)
+
+    def alive(self, sysid: int, now: float, within_s: float) -> bool:
+        """Whether the peer companion was heard (any valid frame) in the last ``within_s`` wall seconds."""
+        return now - self.peer_heard.get(sysid, -math.inf) <= within_s
+
+
+__all__ = ["GCS_TIMEOUT_S", "FormationNetwork"]

@@ -1,0 +1,230 @@
+"""Roles, holds and faults of one companion: a state machine, no sockets, no clock.
+
+Everything it decides comes in as an argument: the simulated (vehicle) time
+``t`` for what changes the numerics (when a hold may end), and a wall time
+``now`` only for what is liveness (how often to repeat a mode request). A
+lockstep flight then takes the same decisions however fast its processes
+run.
+
+States (``cstate`` in the status report, ``companion.mav.protocol``):
+
+* ``WAITING`` -- no role yet, or a role whose first solve has not come;
+* ``FLYING`` -- the controller flies the vehicle (OFFBOARD);
+* ``HOLD_LEADER_LOST`` -- a leader's data went stale: the vehicle's own
+  hover-hold until it is fresh again, then a restart of the controller;
+* ``HOLD_REINIT`` -- the controller failed (a non-finite or exploding
+  residual, or an exception): hover-hold, the controller reset, and a
+  rejoin after ``REINIT_HOLD_S`` of simulated time;
+* ``VEHICLE_LOST`` -- no state from the vehicle: reported, retried.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Collection
+from dataclasses import dataclass, field
+
+from companion.core.formation import TRACK
+from companion.mav.codec import mav
+from companion.mav.protocol import (
+    FLYING,
+    HOLD_LEADER_LOST,
+    HOLD_REINIT,
+    STATE_NAMES,
+    VEHICLE_LOST,
+    WAITING,
+    Role,
+    RoleError,
+    validate_role,
+)
+
+HOVER_HOLD, OFFBOARD = 1, 2  # the vehicle's custom modes (docs/sitl.md)
+REINIT_HOLD_S = 0.5  # simulated seconds in hover-hold after a failed solve
+MODE_RETRY_S = 0.5  # wall seconds between mode requests the vehicle has not confirmed
+
+
+@dataclass(frozen=True)
+class RoleAnswer:
+    """What to answer a role command: ``accepted``, else ``code`` (a
+    ``REASONS`` key) and ``reason``. ``take`` is the role to build a
+    controller for now (None: nothing changes now, or it waits for its
+    leaders' states as ``Supervisor.pending_role``)."""
+
+    accepted: bool
+    code: int = 0
+    reason: str = ""
+    take: Role | None = None
+
+
+@dataclass
+class Supervisor:
+    """Roles, holds and faults. ``texts`` collects the STATUSTEXTs
+    (severity, text) for the caller to send; ``counters`` counts events."""
+
+    sysid: int
+    known: set[int]
+    have_path: bool
+    residual_limit: float = 1e5
+    role: Role | None = None
+    pending_role: Role | None = None
+    state: int = WAITING
+    hold_since_t: float = -math.inf
+    want_mode: int = OFFBOARD
+    last_request: float = -math.inf
+    counters: Counter = field(default_factory=Counter)
+    texts: list[tuple[int, str]] = field(default_factory=list)
+
+    # ------------------------------------------------------------ roles
+
+    def validate(self, role: Role) -> Role:
+        """The role if this companion can fly it, else RoleError."""
+        role = validate_role(role, self.sysid, self.known)
+        if role.scheme == TRACK and not self.have_path:
+            raise RoleError("no path in the configuration")
+        return role
+
+    def command(self, role: Role, heard: Collection[int]) -> RoleAnswer:
+        """A role command; ``heard`` are the peers whose states have come in."""
+        try:
+            role = self.validate(role)
+        except RoleError as exc:
+            return self.refuse(exc)
+        if self.pending_role is not None and role.same_as(self.pending_role):
+            return RoleAnswer(True)  # a retry of the role that waits for its leaders
+        return RoleAnswer(True, take=self.offer(role, heard))
+
+    def refuse(self, exc: RoleError) -> RoleAnswer:
+        """A role command that cannot be flown (also one that did not decode to a role)."""
+        self.counters["roles_refused"] += 1
+        self.texts.append((mav.MAV_SEVERITY_WARNING, f"role refused: {exc}"))
+        return RoleAnswer(False, exc.code, str(exc))
+
+    def offer(self, role: Role, heard: Collection[int]) -> Role | None:
+        """The role to take now, or None: the same role again (idempotent),
+        or one that waits (``pending_role``). A role with new leaders and a
+        transition waits until their states have come in, so that its move
+        starts from the geometry flown now; the old role flies meanwhile
+        (also a first role with a transition: a restarted companion sent
+        back to its slot moves from where it is, measured)."""
+        if role.same_as(self.role):
+            self.pending_role = None
+            return None
+        new_leaders = self.role is None or role.leaders != self.role.leaders
+        if new_leaders and role.transition_s > 0 and not all(s in heard for s in role.leaders):
+            self.pending_role = role
+            return None
+        self.pending_role = None
+        return role
+
+    def pending_ready(self, heard: Collection[int]) -> Role | None:
+        """The pending role, once every one of its leaders has been heard."""
+        if self.pending_role is not None and all(s in heard for s in self.pending_role.leaders):
+            role, self.pending_role = self.pending_role, None
+            return role
+        return None
+
+    def taken(self, role: Role) -> None:
+        """The caller built the controller for ``role``: it flies it from now."""
+        self.role = role
+        self.counters["roles_taken"] += 1
+        self.want_mode = OFFBOARD
+        self.last_request = -math.inf
+
+    def wanted_leaders(self) -> set[int]:
+        """The peers whose states this companion needs (current and pending role)."""
+        wanted = set(self.role.leaders) if self.role is not None else set()
+        if self.pending_role is not None:
+            wanted |= set(self.pending_role.leaders)
+        return wanted
+
+    # ------------------------------------------------------------ control outcomes
+
+    def may_solve(self, t: float) -> bool:
+        """Whether the controller may run at simulated time ``t``. After a
+        re-init it waits ``REINIT_HOLD_S`` of simulated time in hover-hold, so
+        that a lockstep flight rejoins at the same step however slow its
+        processes are; from a leader-lost hold it rejoins at once. True
+        means: solve, and if this ends a hold, ``rejoin`` first."""
+        return self.state != HOLD_REINIT or t - self.hold_since_t >= REINIT_HOLD_S - 1e-9
+
+    def in_hold(self) -> bool:
+        return self.state in (HOLD_LEADER_LOST, HOLD_REINIT)
+
+    def rejoin(self) -> None:
+        """The hold ends: the caller resets the controller and flies again."""
+        self.state = FLYING
+        self.want_mode = OFFBOARD
+        self.last_request = -math.inf
+        self.texts.append((mav.MAV_SEVERITY_INFO, "rejoining the formation"))
+
+    def leaders_missing(self, t: float, heard: Collection[int]) -> None:
+        """A step without fresh data from every leader. Before every leader
+        has been heard once (the subscription still crossing a slow or lossy
+        link) nothing was lost, and the takeover waits for them: the vehicle
+        is still in its own hover-hold."""
+        if self.state != WAITING or (self.role is not None and all(s in heard for s in self.role.leaders)):
+            self.hold(HOLD_LEADER_LOST, t)
+
+    def solved(self, t: float, ok: bool, f_norm: float) -> bool:
+        """The outcome of one update; False (and a re-init hold) if it failed."""
+        if not ok or not f_norm <= self.residual_limit:
+            self.counters["reinits"] += 1
+            self.texts.append((mav.MAV_SEVERITY_WARNING, f"residual {f_norm:.3g}: re-init, hold"))
+            self.hold(HOLD_REINIT, t)
+            return False
+        if self.state == WAITING:
+            self.state = FLYING
+        return True
+
+    def crashed(self, t: float, what: str) -> None:
+        """The controller raised: counted, reported, the same hold as a re-init."""
+        self.counters["controller_errors"] += 1
+        self.texts.append((mav.MAV_SEVERITY_ERROR, f"controller error: {what}"))
+        self.hold(HOLD_REINIT, t)
+
+    def hold(self, why: int, t: float) -> None:
+        if self.state != why:
+            self.state = why
+            self.hold_since_t = t
+            self.want_mode = HOVER_HOLD
+            self.last_request = -math.inf
+            self.counters["holds"] += 1
+            self.texts.append((mav.MAV_SEVERITY_WARNING, STATE_NAMES[why]))
+        elif why == HOLD_REINIT:
+            self.hold_since_t = t  # failed again: the wait starts over
+
+    # ------------------------------------------------------------ vehicle
+
+    def vehicle_link(self, alive: bool) -> None:
+        """Whether the vehicle's states are coming (``alive``)."""
+        if not alive and self.state != VEHICLE_LOST:
+            self.state = VEHICLE_LOST
+            self.counters["vehicle_lost"] += 1
+            self.texts.append((mav.MAV_SEVERITY_ERROR, "vehicle link lost: no state"))
+        elif alive and self.state == VEHICLE_LOST:
+            self.state = FLYING if self.role is not None else WAITING
+            self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
+
+    def mode_request(self, now: float, mode: int, armed: bool, heard: Collection[int]) -> int | None:
+        """The mode to ask the vehicle for now (wall time ``now``; retried
+        every ``MODE_RETRY_S`` until the vehicle reports it), or None. No
+        takeover (OFFBOARD) before every leader's state has come in once."""
+        if self.role is None:
+            return None
+        have_leaders = all(s in heard for s in self.role.leaders)
+        if self.want_mode == OFFBOARD and not have_leaders:
+            return None
+        if mode == self.want_mode and (armed or self.want_mode != OFFBOARD):
+            return None
+        if now - self.last_request <= MODE_RETRY_S:
+            return None
+        self.last_request = now
+        return self.want_mode
+
+    def take_texts(self) -> list[tuple[int, str]]:
+        texts, self.texts = self.texts, []
+        return texts
+
+
+__all__ = ["HOVER_HOLD", "OFFBOARD", "REINIT_HOLD_S", "RoleAnswer", "Supervisor"]

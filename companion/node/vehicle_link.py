@@ -1,0 +1,160 @@
+"""One autopilot: telemetry in, a state out; set-points and mode commands in, MAVLink out.
+
+The socket is handed in. A new state is a pair ATTITUDE + LOCAL_POSITION_NED
+with the same ``time_boot_ms``, later than the last one: the vehicle's clock
+is the companion's time (simulated time in lockstep).
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+from collections import Counter
+
+import numpy as np
+
+from companion.core.params import HeliParams
+from companion.mav.actuators import input_to_controls
+from companion.mav.codec import Codec, mav
+from companion.mav.link import Address
+
+MAX_DATAGRAMS_PER_PUMP = 256
+
+
+class VehicleLink:
+    """The vehicle's last state ``x`` at its time ``t`` [s], its mode and
+    arming, and the wall time its telemetry was last heard (``link_wall``)."""
+
+    def __init__(self, sock: socket.socket, vehicle: Address, sysid: int, codec: Codec) -> None:
+        self.sock = sock
+        self.addr = vehicle.sockaddr
+        self.sysid = sysid
+        self.codec = codec
+        self.counters: Counter[str] = Counter()
+        self.x: np.ndarray | None = None
+        self.t = 0.0
+        self.last_ms = -1
+        self.received = -math.inf  # wall time the last new state was complete
+        self.link_wall = -math.inf
+        self.mode = -1
+        self.armed = False
+        self._pending: dict[int, list] = {}
+
+    # ------------------------------------------------------------ in
+
+    def drain(self, now: float) -> bool:
+        """Every datagram waiting; True if a new state came."""
+        new = False
+        for _ in range(MAX_DATAGRAMS_PER_PUMP):
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self.counters["rx_errors"] += 1
+                break
+            new |= self.receive(data, addr, now)
+        return new
+
+    def receive(self, data: bytes, addr: tuple[str, int], now: float) -> bool:
+        """One datagram; True if it completed a new state."""
+        if addr != self.addr:  # the vehicle socket hears its vehicle only
+            self.counters["rejected_not_vehicle"] += 1
+            return False
+        new = False
+        for m in self.codec.decode(data):
+            if m.get_srcSystem() != self.sysid:
+                continue
+            kind = m.get_type()
+            if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
+                # The link is alive even when the simulated clock stands still
+                # (a lockstep start gate repeats t = 0): only a new time is a new state.
+                self.link_wall = now
+                new |= self._part(m, kind, now)
+            elif kind == "HEARTBEAT":
+                self.mode = m.custom_mode
+                self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif kind == "STATUSTEXT":
+                self.counters["vehicle_texts"] += 1
+        return new
+
+    def _part(self, m, kind: str, now: float) -> bool:
+        ms = m.time_boot_ms
+        if ms <= self.last_ms:
+            return False
+        slot = self._pending.setdefault(ms, [None, None])
+        slot[0 if kind == "LOCAL_POSITION_NED" else 1] = m
+        if slot[0] is None or slot[1] is None:
+            return False
+        lpn, att = slot
+        x = np.array(
+            [
+                lpn.x,
+                lpn.y,
+                lpn.z,
+                lpn.vx,
+                lpn.vy,
+                lpn.vz,
+                att.roll,
+                att.pitch,
+                att.yaw,
+                att.rollspeed,
+                att.pitchspeed,
+                att.yawspeed,
+            ],
+            dtype=float,
+        )
+        if not np.all(np.isfinite(x)):
+            self.counters["rejected_state"] += 1
+            del self._pending[ms]
+            return False
+        self.x = x
+        self.t = ms / 1000.0
+        self.last_ms = ms
+        self.received = now
+        self._pending = {k: v for k, v in self._pending.items() if k > ms}
+        return True
+
+    def alive(self, now: float, timeout_s: float) -> bool:
+        return now - self.link_wall <= timeout_s
+
+    # ------------------------------------------------------------ out
+
+    def send(self, msg) -> None:
+        try:
+            self.sock.sendto(self.codec.encode(msg), self.addr)
+        except OSError:
+            self.counters["tx_errors"] += 1
+
+    def command(self, u: np.ndarray, stamp_ms: int, params: HeliParams) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET for step ``stamp_ms`` (docs/actuators.md)."""
+        controls = input_to_controls(u, params)
+        self.send(mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, self.sysid, 1, controls.tolist()))
+        self.counters["commands"] += 1
+
+    def request_mode(self, mode: int) -> None:
+        """Arm (if not armed) and ask for custom ``mode``."""
+        if not self.armed:
+            self.send(
+                mav.MAVLink_command_long_message(
+                    self.sysid, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
+                )
+            )
+        self.send(
+            mav.MAVLink_command_long_message(
+                self.sysid,
+                1,
+                mav.MAV_CMD_DO_SET_MODE,
+                0,
+                mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                mode,
+                0,
+                0,
+                0,
+                0,
+                0,
+            )
+        )
+
+
+__all__ = ["VehicleLink"]
