@@ -118,13 +118,13 @@ class Companion:
         self.loop = LoopStats([], [])
         self.solved_ms = -1  # the vehicle time [ms] of the last step the controller ran for
         self.warmup_s = math.nan  # set by the caller that loaded the kernels
-        self.controller_hook = None  # tests only: replaces the controller's update
         self._sel = selectors.DefaultSelector()
         self._sel.register(vehicle_sock, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
         self._next_heartbeat = 0.0
         self._next_status = 0.0
+        self._next_wall_status = 0.0
 
     # ------------------------------------------------------------ loop
 
@@ -186,8 +186,6 @@ class Companion:
     # ------------------------------------------------------------ steps of the loop
 
     def _update(self, inputs):
-        if self.controller_hook is not None:
-            return self.controller_hook(self.step, self.vehicle.t, self.vehicle.x, inputs)
         obstacles = self.step.obstacles(self.vehicle.t, self.o.sysid, self.net.peers)
         return self.step.update(self.vehicle.t, self.vehicle.x, inputs, obstacles)
 
@@ -272,11 +270,27 @@ class Companion:
             mode = sup.mode_request(now, v.mode, v.armed, net.peers)
             if mode is not None:
                 v.request_mode(mode)
-        # Status on the vehicle's clock: 5 Hz of simulated time in lockstep too.
-        if v.x is not None and v.t >= self._next_status - 1e-9:
-            self._next_status = v.t + 1.0 / self.o.status_hz
-            net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
+        self._report(now)
         self._texts()
+
+    def _report(self, now: float) -> None:
+        """Status at 5 Hz of the vehicle's clock (simulated time in lockstep),
+        each sample sent once its step has been solved: a sample at t = 0
+        sent before the first role or the first leader data came would hold
+        no error, and a flight's statistics would depend on which came first.
+        Until then (no role yet; a step waiting for leader data) a sample
+        goes out at 5 Hz of wall time without taking the step's slot, so the
+        ground station hears the companion while the clock stands still."""
+        v, period = self.vehicle, 1.0 / self.o.status_hz
+        if v.x is None:
+            return
+        if v.t >= self._next_status - 1e-9 and self.sup.role is not None and not self._unsolved():
+            self._next_status = v.t + period
+        elif (v.t >= self._next_status - 1e-9 or self.sup.role is None) and now >= self._next_wall_status:
+            self._next_wall_status = now + period
+        else:
+            return
+        self.net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
 
     def _heartbeat_msg(self):
         """STANDBY without a role, ACTIVE with one; custom_mode: the cstate."""

@@ -1,0 +1,172 @@
+"""The supervisor alone: roles, holds and faults, without sockets or a clock."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from companion.core.formation import L_ALPHA, L_L, TRACK
+from companion.mav.codec import mav
+from companion.mav.protocol import FLYING, HOLD_LEADER_LOST, HOLD_REINIT, VEHICLE_LOST, WAITING, Role
+from companion.node.supervisor import HOVER_HOLD, OFFBOARD, REINIT_HOLD_S, Supervisor
+
+BEHIND_1 = Role(L_ALPHA, (1,), (4.0, math.pi, 0.0, 0.0))
+
+
+def follower(sysid: int = 2) -> Supervisor:
+    return Supervisor(sysid, known={1, 2, 3}, have_path=True)
+
+
+def texts(sup: Supervisor) -> list[str]:
+    return [t for _, t in sup.take_texts()]
+
+
+def test_a_valid_role_is_taken_and_a_repeat_changes_nothing():
+    sup = follower()
+    answer = sup.command(BEHIND_1, heard=())
+    assert answer.accepted and answer.take == BEHIND_1
+    sup.taken(answer.take)
+    assert sup.role == BEHIND_1 and sup.want_mode == OFFBOARD
+    # The ground station retries until it has an ACK: the same role again
+    # (up to the wire's float32 rounding) is accepted and taken no second time.
+    again = Role(L_ALPHA, (1,), (4.0 + 1e-7, math.pi, 0.0, 0.0))
+    answer = sup.command(again, heard=())
+    assert answer.accepted and answer.take is None
+    assert sup.counters["roles_taken"] == 1
+
+
+@pytest.mark.parametrize(
+    ("role", "code", "words"),
+    [
+        (Role(L_ALPHA, (2,), (4.0, math.pi, 0.0, 0.0)), 3, "cannot lead itself"),
+        (Role(L_ALPHA, (7,), (4.0, math.pi, 0.0, 0.0)), 5, "unknown leader"),
+        (Role(L_L, (1, 1), (4.0, 4.0, 1.0, 0.0)), 4, "two distinct leaders"),
+        (Role(L_ALPHA, (1,), (math.nan, math.pi, 0.0, 0.0)), 2, "non-finite"),
+    ],
+)
+def test_an_invalid_role_is_refused_with_its_reason_and_the_old_one_flies_on(role, code, words):
+    sup = follower()
+    sup.taken(BEHIND_1)
+    answer = sup.command(role, heard=(1,))
+    assert not answer.accepted and answer.code == code and answer.take is None
+    assert sup.role == BEHIND_1
+    assert any(words in t for t in texts(sup))
+    assert sup.counters["roles_refused"] == 1
+
+
+def test_track_without_a_path_is_refused():
+    sup = Supervisor(1, known={1, 2}, have_path=False)
+    answer = sup.command(Role(TRACK, (), (0.0, 0.0, 0.0, 0.0)), heard=())
+    assert not answer.accepted and answer.code == 10
+
+
+def test_a_role_with_new_leaders_and_a_transition_waits_for_their_states():
+    sup = follower(3)
+    sup.taken(Role(L_ALPHA, (1,), (4.0, math.pi, 0.0, 0.0)))
+    move = Role(L_L, (1, 2), (4.0, 4.0, math.pi / 2, 0.0), transition_s=5.0)
+    answer = sup.command(move, heard=(1,))
+    assert answer.accepted and answer.take is None
+    assert sup.pending_role == move and sup.role.leaders == (1,)  # the old role flies meanwhile
+    assert sup.wanted_leaders() == {1, 2}  # ... and the new leader's stream is asked for
+    assert sup.command(move, heard=(1,)).take is None  # a retry while it waits
+    assert sup.pending_ready(heard=(1,)) is None
+    assert sup.pending_ready(heard=(1, 2)) == move
+    assert sup.pending_role is None
+
+
+def test_a_first_role_with_a_transition_also_waits():
+    """A restarted companion sent back to its slot moves from where it is, measured."""
+    sup = follower()
+    role = Role(L_ALPHA, (1,), (4.0, math.pi, 0.0, 0.0), transition_s=10.0)
+    assert sup.command(role, heard=()).take is None and sup.pending_role == role
+    assert sup.pending_ready(heard=(1,)) == role
+
+
+def test_leader_lost_holds_and_rejoins_when_its_data_is_back():
+    sup = follower()
+    sup.taken(BEHIND_1)
+    # Before the leader was ever heard nothing is lost: no hold, no takeover.
+    sup.leaders_missing(0.0, heard=())
+    assert sup.state == WAITING
+    assert sup.mode_request(now=0.0, mode=HOVER_HOLD, armed=True, heard=()) is None
+    assert sup.solved(0.0, ok=True, f_norm=1.0)
+    assert sup.state == FLYING
+    assert sup.mode_request(now=0.0, mode=HOVER_HOLD, armed=True, heard=(1,)) == OFFBOARD
+    # Its data goes stale: the vehicle's own hover-hold.
+    sup.leaders_missing(3.0, heard=(1,))
+    assert sup.state == HOLD_LEADER_LOST and sup.want_mode == HOVER_HOLD
+    assert "hold: leader lost" in texts(sup)
+    assert sup.mode_request(now=10.0, mode=OFFBOARD, armed=True, heard=(1,)) == HOVER_HOLD
+    # Fresh data again: it may solve at once, and rejoins.
+    assert sup.in_hold() and sup.may_solve(3.01)
+    sup.rejoin()
+    assert sup.state == FLYING and sup.want_mode == OFFBOARD
+    assert "rejoining the formation" in texts(sup)
+    assert sup.counters["holds"] == 1
+
+
+def test_an_exploding_residual_holds_for_a_fixed_span_of_simulated_time():
+    sup = follower()
+    sup.taken(BEHIND_1)
+    assert sup.solved(1.0, ok=True, f_norm=10.0)
+    assert not sup.solved(1.01, ok=True, f_norm=1e7)  # beyond residual_limit (1e5)
+    assert sup.state == HOLD_REINIT and sup.counters["reinits"] == 1
+    assert any("re-init" in t for t in texts(sup))
+    # The rejoin comes after REINIT_HOLD_S of the vehicle's time, however
+    # much or little wall time passes: a lockstep flight rejoins at the same step.
+    assert not sup.may_solve(1.01 + REINIT_HOLD_S - 0.01)
+    assert sup.may_solve(1.01 + REINIT_HOLD_S)
+    sup.rejoin()
+    assert sup.state == FLYING
+
+
+def test_a_non_finite_residual_and_a_failed_solve_are_failures():
+    for ok, f_norm in ((True, math.nan), (False, 1.0), (True, math.inf)):
+        sup = follower()
+        sup.taken(BEHIND_1)
+        assert not sup.solved(0.5, ok=ok, f_norm=f_norm)
+        assert sup.state == HOLD_REINIT
+
+
+def test_a_controller_exception_holds_like_a_reinit_and_is_counted():
+    sup = follower()
+    sup.taken(BEHIND_1)
+    sup.solved(0.0, ok=True, f_norm=1.0)
+    sup.crashed(2.0, "ValueError: math domain error")
+    assert sup.state == HOLD_REINIT and sup.want_mode == HOVER_HOLD
+    assert sup.counters["controller_errors"] == 1
+    severities = dict((t, s) for s, t in sup.take_texts())
+    assert severities["controller error: ValueError: math domain error"] == mav.MAV_SEVERITY_ERROR
+    # Failing again while holding starts the wait over.
+    sup.crashed(2.3, "again")
+    assert not sup.may_solve(2.0 + REINIT_HOLD_S)
+    assert sup.may_solve(2.3 + REINIT_HOLD_S)
+
+
+def test_vehicle_lost_and_back():
+    sup = follower()
+    sup.taken(BEHIND_1)
+    sup.solved(0.0, ok=True, f_norm=1.0)
+    sup.vehicle_link(alive=False)
+    sup.vehicle_link(alive=False)
+    assert sup.state == VEHICLE_LOST and sup.counters["vehicle_lost"] == 1
+    assert "vehicle link lost: no state" in texts(sup)
+    sup.vehicle_link(alive=True)
+    assert sup.state == FLYING and "vehicle link back" in texts(sup)
+    # Without a role it goes back to waiting.
+    idle = follower()
+    idle.vehicle_link(alive=False)
+    idle.vehicle_link(alive=True)
+    assert idle.state == WAITING
+
+
+def test_mode_requests_are_retried_until_the_vehicle_confirms():
+    sup = follower()
+    assert sup.mode_request(now=0.0, mode=HOVER_HOLD, armed=False, heard=(1,)) is None  # no role: no takeover
+    sup.taken(BEHIND_1)
+    assert sup.mode_request(now=100.0, mode=HOVER_HOLD, armed=False, heard=(1,)) == OFFBOARD
+    assert sup.mode_request(now=100.2, mode=HOVER_HOLD, armed=False, heard=(1,)) is None  # asked 0.2 s ago
+    assert sup.mode_request(now=100.6, mode=HOVER_HOLD, armed=True, heard=(1,)) == OFFBOARD
+    assert sup.mode_request(now=200.0, mode=OFFBOARD, armed=True, heard=(1,)) is None  # confirmed
+    assert sup.mode_request(now=200.0, mode=OFFBOARD, armed=False, heard=(1,)) == OFFBOARD  # disarmed under us
