@@ -162,8 +162,13 @@ def _main(argv: list[str] | None = None) -> int:
         return 2
     companion = Companion(options, vehicle_sock, net_sock)
 
+    loaded = False
+
     def _stop(signum, frame):
         companion.stop()
+        if not loaded:
+            # Loading (a cold compile takes minutes): end now, not when it is done.
+            raise SystemExit(0)
 
     signal.signal(signal.SIGINT, _stop)
     signal.signal(signal.SIGTERM, _stop)
@@ -175,6 +180,7 @@ def _main(argv: list[str] | None = None) -> int:
     )
     try:
         companion.warmup_s = _load_kernels(companion)
+        loaded = True
         if not companion.stopped:
             print(
                 f"heliform-companion {args.sysid}: ready ({companion.warmup_s:.1f} s to load the kernels)", flush=True
@@ -199,7 +205,7 @@ def _load_kernels(companion) -> float:
 
     t0 = time.perf_counter()
     sc = companion.o.scenario
-    with Loading(companion.net):
+    with Loading(companion.net, companion.vehicle):
         warm_up(sc.params, sc.controller, companion.period)
         exercise(sc.params, sc.controller, companion.period, companion.step.path)
     return time.perf_counter() - t0

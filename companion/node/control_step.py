@@ -188,10 +188,14 @@ class ControlStep:
         return StepResult(u, stats)
 
     def track_error(self, t: float, x: np.ndarray, inputs: LeaderInputs) -> None:
-        """The formation error now (for the status report)."""
-        y, _ = formation_output(self.role.scheme, x, inputs.nodes[:, 0], self.params, self.config.yaw_relative)
-        e = np.empty(4)
-        error_into(self.role.scheme, y, self.controller.target.at(t), e)
+        """The formation error now (for the status report; NaN where the
+        plain-Python fallback raises on values numba carries as NaN)."""
+        e = np.full(4, math.nan)
+        try:
+            y, _ = formation_output(self.role.scheme, x, inputs.nodes[:, 0], self.params, self.config.yaw_relative)
+            error_into(self.role.scheme, y, self.controller.target.at(t), e)
+        except (ValueError, ArithmeticError):
+            e[:] = math.nan
         self.last_error = e
 
     def reset(self) -> None:

@@ -5,7 +5,8 @@ cache and a minute or more from a cold one. Meanwhile a background thread
 owns the formation socket:
 
 * HEARTBEAT at 1 Hz (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
-  MAV_STATE_BOOT) to every ``--network`` entry and every ground station heard;
+  MAV_STATE_BOOT) to every ``--network`` entry, every ground station heard
+  and the vehicle;
 * COMMAND_LONG MAV_CMD_REQUEST_MESSAGE for HEARTBEAT (param1 = 0) answered
   with a HEARTBEAT;
 * a role command answered with COMMAND_ACK MAV_RESULT_TEMPORARILY_REJECTED:
@@ -25,6 +26,7 @@ import time
 from companion.mav.codec import mav
 from companion.mav.protocol import COMPANION_COMPID, ROLE_COMMAND, ack
 from companion.node.network import FormationNetwork
+from companion.node.vehicle_link import VehicleLink
 
 HEARTBEAT_S = 1.0
 
@@ -52,8 +54,9 @@ def answer_request(net: FormationNetwork, m, addr: tuple[str, int], hb) -> bool:
 class Loading:
     """The loading thread: ``with Loading(net): warm_up(...)``."""
 
-    def __init__(self, net: FormationNetwork, period_s: float = 0.05) -> None:
+    def __init__(self, net: FormationNetwork, vehicle: VehicleLink | None = None, period_s: float = 0.05) -> None:
         self.net = net
+        self.vehicle = vehicle
         self.poll_s = period_s
         self.rejected = 0  # role commands answered TEMPORARILY_REJECTED
         self._stop = threading.Event()
@@ -82,6 +85,8 @@ class Loading:
                 next_hb = now + HEARTBEAT_S
                 net.expire(now)
                 net.broadcast(net.codec.encode(hb))
+                if self.vehicle is not None:
+                    self.vehicle.send(hb)  # the autopilot, too, hears a companion alive and booting
             try:
                 ready, _, _ = select.select([net.sock], [], [], min(self.poll_s, max(next_hb - now, 0.0)))
             except (OSError, ValueError):
