@@ -198,7 +198,7 @@ class FormationNetwork:
 
     def _interval(self, m, addr: tuple[str, int], now: float) -> None:
         src, comp = m.get_srcSystem(), m.get_srcComponent()
-        if int(m.param1) != mav.MAVLINK_MSG_ID_ODOMETRY:
+        if m.param1 != mav.MAVLINK_MSG_ID_ODOMETRY:  # a float field; NaN or inf is no message id
             self.send(ack(m.command, mav.MAV_RESULT_UNSUPPORTED, 0, src, comp), addr)
             return
         if m.param2 < 0:

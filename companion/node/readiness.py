@@ -43,7 +43,7 @@ def answer_request(net: FormationNetwork, m, addr: tuple[str, int], hb) -> bool:
     if m.command != mav.MAV_CMD_REQUEST_MESSAGE:
         return False
     src, comp = m.get_srcSystem(), m.get_srcComponent()
-    if int(m.param1) == mav.MAVLINK_MSG_ID_HEARTBEAT:
+    if m.param1 == mav.MAVLINK_MSG_ID_HEARTBEAT:  # a float field; NaN or inf is no message id
         net.send(hb, addr)
         net.send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, src, comp), addr)
     else:

@@ -1,0 +1,94 @@
+"""A lockstep flight does not depend on the order in which its companions start.
+
+Three starts of the same two-helicopter flight (seed, turbulence): the
+follower's role before its first state, after it, and a follower that flies
+(waits) before its leader's process exists. The state logs must be the same
+bytes: what the controller computes may depend on simulated time and data,
+never on which process was ready first.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from support.flight import Flight, write_scenario
+
+from companion.core.formation import L_ALPHA
+from companion.mav.codec import mav
+from companion.mav.protocol import ROLE_COMMAND, Role, role_to_command
+
+# Sent over the wire in every run: the command's float32 fields are the role.
+BEHIND = Role(L_ALPHA, (1,), (4.0, math.pi, 0.0, 0.0))
+
+
+def _scenario(tmp_path):
+    vehicles = [
+        {"sysid": 1, "north_m": 0.0, "east_m": 0.0, "down_m": -10.0},
+        {"sysid": 2, "north_m": -3.0, "east_m": 0.8, "down_m": -10.4, "yaw_deg": 20.0},
+    ]
+    wind = {"turbulence": {"std_n": 0.2, "time_constant_s": 2.0}}
+    return write_scenario(tmp_path / "two.yaml", vehicles, seed=7, wind=wind)
+
+
+def _status(f: Flight, sysid: int, name: str, value: int | None = None, seconds: float = 120):
+    return f.wait_for(
+        lambda m: (
+            m.get_type() == "NAMED_VALUE_INT"
+            and m.get_srcSystem() == sysid
+            and m.name == name
+            and (value is None or m.value == value)
+        ),
+        seconds,
+    )
+
+
+def _assign(f: Flight, sysid: int, role: Role, seconds: float = 120) -> None:
+    """Send until ACCEPTED (TEMPORARILY_REJECTED while it loads its kernels)."""
+    for _ in range(int(seconds / 0.5)):
+        f.send(role_to_command(role, sysid), sysid)
+        try:
+            ack = f.wait_for(lambda m: m.get_type() == "COMMAND_ACK" and m.command == ROLE_COMMAND, 0.5)
+        except TimeoutError:
+            continue
+        if ack.result == mav.MAV_RESULT_ACCEPTED:
+            return
+        assert ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    raise AssertionError("role never accepted")
+
+
+def _fly(tmp_path, name: str, order: str) -> bytes:
+    log = tmp_path / f"{name}.bin"
+    f = Flight(_scenario(tmp_path), tmp_path)
+    try:
+        f.start_sitl(state_log=log, duration=4.0)
+        if order == "role first":
+            f.start_companion(1, [1, 2], "--role", "leader")
+            f.start_companion(2, [1, 2])
+            _assign(f, 2, BEHIND)
+        elif order == "state first":
+            f.start_companion(1, [1, 2], "--role", "leader")
+            f.start_companion(2, [1, 2])
+            _status(f, 2, "role", -1)  # it has its vehicle's first state, and no role
+            _assign(f, 2, BEHIND)
+        else:  # "follower first": it has its role and waits for a leader that is not there
+            f.start_companion(2, [1, 2])
+            _assign(f, 2, BEHIND)
+            _status(f, 2, "role", BEHIND.scheme)
+            f.start_companion(1, [1, 2], "--role", "leader")
+        assert f.wait("sitl", timeout=300) == 0, f.log("sitl")
+    finally:
+        f.close()
+    return log.read_bytes()
+
+
+@pytest.mark.slow
+def test_start_up_order_changes_no_bit(tmp_path):
+    logs = {
+        order: _fly(tmp_path, order.replace(" ", "_"), order)
+        for order in ("role first", "state first", "follower first")
+    }
+    first = logs["role first"]
+    assert len(first) > 400 * 33 * 8  # the whole flight (4 s at 100 Hz), not an early end
+    for order, data in logs.items():
+        assert data == first, f"{order}: the state log differs from 'role first'"
