@@ -47,7 +47,7 @@ from companion.mav.signing import Signing
 from companion.node.control_step import ControlStep
 from companion.node.network import FormationNetwork
 from companion.node.readiness import answer_request, heartbeat
-from companion.node.status import Status, status_frames
+from companion.node.status import ReportClock, Status, status_frames
 from companion.node.supervisor import Supervisor
 from companion.node.vehicle_link import VehicleLink
 
@@ -123,8 +123,7 @@ class Companion:
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
         self._next_heartbeat = 0.0
-        self._next_status = 0.0
-        self._next_wall_status = 0.0
+        self._reports = ReportClock(o.status_hz)
 
     # ------------------------------------------------------------ loop
 
@@ -274,23 +273,9 @@ class Companion:
         self._texts()
 
     def _report(self, now: float) -> None:
-        """Status at 5 Hz of the vehicle's clock (simulated time in lockstep),
-        each sample sent once its step has been solved: a sample at t = 0
-        sent before the first role or the first leader data came would hold
-        no error, and a flight's statistics would depend on which came first.
-        Until then (no role yet; a step waiting for leader data) a sample
-        goes out at 5 Hz of wall time without taking the step's slot, so the
-        ground station hears the companion while the clock stands still."""
-        v, period = self.vehicle, 1.0 / self.o.status_hz
-        if v.x is None:
-            return
-        if v.t >= self._next_status - 1e-9 and self.sup.role is not None and not self._unsolved():
-            self._next_status = v.t + period
-        elif (v.t >= self._next_status - 1e-9 or self.sup.role is None) and now >= self._next_wall_status:
-            self._next_wall_status = now + period
-        else:
-            return
-        self.net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
+        v = self.vehicle
+        if v.x is not None and self._reports.due(v.t, now, self.sup.role is not None, not self._unsolved()):
+            self.net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
 
     def _heartbeat_msg(self):
         """STANDBY without a role, ACTIVE with one; custom_mode: the cstate."""

@@ -41,6 +41,32 @@ class Status:
     deadline_misses: int = 0
 
 
+class ReportClock:
+    """When to send a report: at ``rate_hz`` of the vehicle's clock
+    (simulated time in lockstep), each sample once its step has been solved
+    (``settled``). A sample at t = 0 sent before the first role or the first
+    leader data came would hold no error, and a flight's statistics would
+    depend on which came first. Until then (no role yet; a step waiting for
+    leader data) a sample goes out at ``rate_hz`` of wall time ``now``
+    without taking the step's slot, so the ground station hears the
+    companion while the clock stands still."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period = 1.0 / rate_hz
+        self.next_t = 0.0
+        self.next_wall = -math.inf
+
+    def due(self, t: float, now: float, has_role: bool, settled: bool) -> bool:
+        slot = t >= self.next_t - 1e-9
+        if slot and has_role and settled:
+            self.next_t = t + self.period
+            return True
+        if (slot or not has_role) and now >= self.next_wall:
+            self.next_wall = now + self.period
+            return True
+        return False
+
+
 def formation_error_m(role: Role | None, e: np.ndarray) -> float:
     """The error as one distance [m]: angle errors times the desired lever."""
     if role is None or not np.all(np.isfinite(e)):
@@ -89,4 +115,4 @@ def status_frames(codec: Codec, s: Status) -> bytes:
     return b"".join(frames)
 
 
-__all__ = ["FLOAT32_MAX", "Status", "float32", "formation_error_m", "status_frames"]
+__all__ = ["FLOAT32_MAX", "ReportClock", "Status", "float32", "formation_error_m", "status_frames"]
