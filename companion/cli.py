@@ -156,11 +156,12 @@ def _main(argv: list[str] | None = None) -> int:
             signing=signing_from_args(args),
         )
         # The sockets first: a busy port ends here, before a minute of loading.
-        vehicle_sock, net_sock = open_sockets(options)
+        companion = Companion(options, *open_sockets(options))
+        if role is not None:
+            companion.sup.validate(role)  # also: a path to track
     except (ConfigError, AddressError, KeyFileError, RoleError, ValueError) as exc:
         print(f"heliform-companion: {exc}", file=sys.stderr)
         return 2
-    companion = Companion(options, vehicle_sock, net_sock)
 
     loaded = False
 
