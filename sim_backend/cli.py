@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=0.5,
         metavar="S",
-        help="lockstep: wall seconds to wait for a command before counting a miss",
+        help="lockstep: wall seconds to wait for the command of a vehicle whose companion is silent "
+        "(a live companion is waited for) before counting a miss",
     )
     ap.add_argument(
         "--start-gate",

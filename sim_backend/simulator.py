@@ -38,15 +38,25 @@ from sim_backend.world import OFFBOARD, World
 MAX_DATAGRAMS_PER_PUMP = 256  # per socket: a flood cannot stall a step
 
 
+# A companion sends heartbeats at 1 Hz (also while it loads its kernels or
+# waits for its leaders): silent for 2.5 of them, it is gone.
+COMPANION_LIVENESS_S = 2.5
+
+
 @dataclass(frozen=True)
 class SimOptions:
     clock: str = "lockstep"  # or "realtime"
     bind_host: str = "127.0.0.1"
     base_port: int = 14560
     outs: tuple[Address, ...] = ()
-    lockstep_timeout_s: float = 0.5  # wall seconds to wait for a command
+    # Lockstep waits for a vehicle's command as long as its companion is
+    # alive (heard within COMPANION_LIVENESS_S), and this long (wall) for one
+    # that is silent: a machine's speed never decides a step's numbers.
+    lockstep_timeout_s: float = 0.5
     start_gate: bool = False  # lockstep: hold t = 0 until every vehicle is OFFBOARD
-    start_timeout_s: float = 120.0  # ... for at most this long (wall)
+    # ... while any vehicle not yet OFFBOARD has a live companion; with none
+    # heard, give up after this long (wall) and fly without them.
+    start_timeout_s: float = 120.0
     failsafe_timeout_s: float = 0.3
     seed: int | None = None  # overrides the scenario's
     state_log: str | None = None
@@ -141,19 +151,29 @@ class Simulator:
         clock = None if self._gate_open else time.monotonic() - self.wall_start
         for v in self.vehicles:
             v.telemetry(self.t, clock)
-        deadline = time.monotonic() + self.options.lockstep_timeout_s
+        start = time.monotonic()
         self._pump(0.0)
         waiting = [v for v in self.vehicles if v.awaiting(t_us)]
         while waiting:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                for v in waiting:
-                    v.counters["lockstep_misses"] += 1
+            now = time.monotonic()
+            # A live companion is waited for however long its step takes; a
+            # silent one (gone, or never heard) for lockstep_timeout_s.
+            late = [
+                v
+                for v in waiting
+                if now - v.companion_heard >= COMPANION_LIVENESS_S and now - start > self.options.lockstep_timeout_s
+            ]
+            for v in late:
+                v.counters["lockstep_misses"] += 1
+            waiting = [v for v in waiting if v not in late]
+            if not waiting:
                 break
-            self._pump(remaining)
+            self._pump(0.05)
             waiting = [v for v in waiting if v.awaiting(t_us)]
         if not self._gate_open:
-            timed_out = time.monotonic() - self.wall_start > self.options.start_timeout_s
+            now = time.monotonic()
+            alive = any(v.mode != OFFBOARD and now - v.companion_heard < COMPANION_LIVENESS_S for v in self.vehicles)
+            timed_out = now - self.wall_start > self.options.start_timeout_s and not alive
             if all(v.mode == OFFBOARD for v in self.vehicles) or timed_out:
                 self._gate_open = True
                 self._gate_wall = time.monotonic()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import socket
+import time
 import traceback
 from collections import Counter
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ import numpy as np
 from companion.mav.actuators import controls_to_input, input_to_controls
 from companion.mav.codec import REJECTIONS, Codec, mav
 from companion.mav.link import Address
-from companion.mav.protocol import euler_to_quaternion, state_to_odometry
+from companion.mav.protocol import COMPANION_COMPID, euler_to_quaternion, state_to_odometry
 from companion.mav.signing import Signing
 from sim_backend.world import HOVER_HOLD, LAND, MODE_NAMES, OFFBOARD, STANDBY, Autopilot, World
 
@@ -155,6 +156,7 @@ class SimVehicle:
         self.out_streams = Streams(dict(OUT_RATES))
         self.counters: Counter[str] = Counter()
         self.command_stamp_us = -1
+        self.companion_heard = -math.inf  # wall time of the last frame from this vehicle's companion
 
     # ------------------------------------------------------------ the world's view
 
@@ -205,6 +207,11 @@ class SimVehicle:
     def handle(self, data: bytes, addr: tuple[str, int], t: float) -> None:
         """One datagram from ``addr``; anything invalid is counted, never raised."""
         for msg in self.codec.decode(data):
+            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
+                # Liveness, on the wall clock: a companion still loading its
+                # kernels or waiting for its leaders sends heartbeats, and the
+                # lockstep waits for it as long as it does.
+                self.companion_heard = time.monotonic()
             if addr not in self._out_addrs:
                 if addr not in self.peers and len(self.peers) >= MAX_PEERS:
                     oldest = min(self.peers, key=self.peers.__getitem__)
