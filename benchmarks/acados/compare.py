@@ -41,12 +41,15 @@ from companion.core.dynamics import hover_trim
 from companion.core.formation import L_ALPHA, formation_output
 from companion.core.params import HeliParams
 from companion.core.prediction import constant_velocity_forecast
-from companion.core.state import NX
 
 DESIRED = np.array([3.0, math.pi, 0.0, 0.0])  # l [m], alpha [rad], z [m], yaw relative [rad]
 SCENARIOS = ("hover", "line")
 LINE_SPEED_MPS = 1.0
 SETTLED_M = 0.05
+# Errors closer than this are equal: a tenth of a millimetre is far below
+# what a formation of model helicopters can hold or measure.
+ERROR_EQUAL_M = 1e-4
+NATIVE_FLAGS = "-O3 -march=native -ffast-math"
 # Table I's count for l-alpha at k_max = 2, N_t = 20 (Saffarian & Fahimi).
 TABLE_I_L_ALPHA_K2_N20 = 82339
 
@@ -65,7 +68,24 @@ def solver_grid(available: tuple[str, ...], horizon_steps: int) -> list:
                     qps.append((qp, n))
         else:
             qps.append((qp, None))
-    return [SolverConfig(qp_solver=qp, cond_n=n, integrator_stages=s) for s in (1, 2, 4) for qp, n in qps]
+    grid = [SolverConfig(qp_solver=qp, cond_n=n, integrator_stages=s) for s in (1, 2, 4) for qp, n in qps]
+    # Around the usual winners: HPIPM's faster modes, its warm start, the
+    # Euler step written out as discrete dynamics, and the generated
+    # functions compiled as heliform's kernels are (native, fast math).
+    for qp, n in (("FULL_CONDENSING_HPIPM", None), ("PARTIAL_CONDENSING_HPIPM", 5)):
+        if qp not in available:
+            continue
+        grid += [
+            SolverConfig(qp_solver=qp, cond_n=n, hpipm_mode="SPEED"),
+            SolverConfig(qp_solver=qp, cond_n=n, hpipm_mode="SPEED_ABS"),
+            SolverConfig(qp_solver=qp, cond_n=n, qp_warm_start=1),
+            SolverConfig(qp_solver=qp, cond_n=n, integrator="DISCRETE"),
+            SolverConfig(qp_solver=qp, cond_n=n, compile_flags=NATIVE_FLAGS),
+            SolverConfig(
+                qp_solver=qp, cond_n=n, hpipm_mode="SPEED_ABS", integrator="DISCRETE", compile_flags=NATIVE_FLAGS
+            ),
+        ]
+    return grid
 
 
 def leader_state(scenario: str, trim: np.ndarray, t: float) -> np.ndarray:
@@ -200,12 +220,12 @@ def _summary(lane: Lane, dt: float, settle_s: float) -> dict:
 
 def run(
     scenario: str = "hover",
-    duration_s: float = 10.0,
-    settle_s: float = 5.0,
+    duration_s: float = 20.0,
+    settle_s: float = 10.0,
     block: int = 10,
     configs: list | None = None,
     heliform_k_max: tuple[int, ...] = (3, 2),
-    interfaces: tuple[str, ...] = ("ctypes",),
+    api_lane: bool = True,
     dt: float = 0.01,
     build_dir: Path | None = None,
     progress: bool = False,
@@ -229,13 +249,14 @@ def run(
         name = f"heliform C/GMRES k_max={k}" + (" (default)" if k == base.k_max else "")
         lanes.append(Lane(name, "heliform", ctl, follower_start(trim), {"config": cfg}))
     t_build = time.perf_counter()
-    for sc in configs:
-        for interface in interfaces:
-            if progress:
-                print(f"  acados {sc.label} ({interface}) ...", file=sys.stderr, flush=True)
-            ctl = AcadosFollower(params, base, DESIRED, sc, build_dir or BUILD_DIR, interface=interface)
-            name = f"acados {sc.label}" + ("" if interface == "ctypes" else " [Python API]")
-            lanes.append(Lane(name, "acados", ctl, follower_start(trim), {"config": base, "solver": sc, "interface": interface}))
+    pairs = [(sc, "handover") for sc in configs] + ([(configs[0], "api")] if api_lane and configs else [])
+    for sc, interface in pairs:
+        if progress:
+            print(f"  acados {sc.label} ({interface}) ...", file=sys.stderr, flush=True)
+        ctl = AcadosFollower(params, base, DESIRED, sc, build_dir or BUILD_DIR, interface=interface)
+        name = f"acados {sc.label}" + ("" if interface == "handover" else " [Python API]")
+        settings = {"config": base, "solver": sc, "interface": interface}
+        lanes.append(Lane(name, "acados", ctl, follower_start(trim), settings))
     build_s = time.perf_counter() - t_build
     steps = round(duration_s / dt)
     t0 = time.perf_counter()
@@ -285,7 +306,7 @@ def verdict(rows: list[dict]) -> dict:
         "speedup_solver_alone": fastest_solver["solver_median_us"] / hf["solver_median_us"],
         "heliform_rms_error_m": hf["rms_error_m"],
         "acados_rms_error_m": fastest_whole["rms_error_m"],
-        "error_equal_or_better": hf["rms_error_m"] <= fastest_whole["rms_error_m"] * 1.05 + 1e-4,
+        "error_equal_or_better": hf["rms_error_m"] <= fastest_whole["rms_error_m"] + ERROR_EQUAL_M,
     }
 
 
@@ -316,7 +337,8 @@ def format_table(result: dict) -> str:
             f"whole update: {v['acados_fastest_whole']} / {v['heliform']} = {v['speedup_whole_update']:.1f}x",
             f"solver alone: {v['acados_fastest_solver']} / {v['heliform']} = {v['speedup_solver_alone']:.1f}x",
             f"closed-loop RMS error after settling: heliform {v['heliform_rms_error_m']:.2e} m, "
-            f"acados {v['acados_rms_error_m']:.2e} m ({'equal or better' if v['error_equal_or_better'] else 'worse'})",
+            f"acados {v['acados_rms_error_m']:.2e} m "
+            f"({'equal (within 0.1 mm) or better' if v['error_equal_or_better'] else 'worse'})",
         ]
     return "\n".join(lines)
 
@@ -325,11 +347,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.acados.compare", description=__doc__.splitlines()[0])
     parser.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
     parser.add_argument("--scenario", choices=(*SCENARIOS, "all"), default="all", help="the leader (default: all)")
-    parser.add_argument("--duration", type=float, default=10.0, metavar="S", help="simulated seconds (default 10)")
-    parser.add_argument("--settle", type=float, default=5.0, metavar="S", help="errors after S seconds (default 5)")
+    parser.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
+    parser.add_argument("--settle", type=float, default=10.0, metavar="S", help="errors after S seconds (default 10)")
     parser.add_argument("--block", type=int, default=10, metavar="K", help="periods per turn of a lane (default 10)")
     parser.add_argument("--quick", action="store_true", help="one acados configuration per QP solver, Euler only")
-    parser.add_argument("--python-api", action="store_true", help="also time acados through AcadosOcpSolver.set/get")
+    parser.add_argument(
+        "--no-python-api",
+        action="store_true",
+        help="leave out the lane that runs the first configuration through AcadosOcpSolver.set/get",
+    )
     args = parser.parse_args(argv)
     if not (math.isfinite(args.duration) and args.duration >= 0.1):
         parser.error(f"--duration must be >= 0.1 s (got {args.duration})")
@@ -351,7 +377,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.settle,
                 args.block,
                 configs,
-                interfaces=("ctypes", "api") if args.python_api else ("ctypes",),
+                api_lane=not args.no_python_api,
                 progress=True,
             )
             print(format_table(result))

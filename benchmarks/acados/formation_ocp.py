@@ -42,8 +42,10 @@ from pathlib import Path
 import numpy as np
 
 from companion.core.design import ControllerConfig, output_weights
-from companion.core.formation import GEO, L_ALPHA
+from companion.core.estimator import observer_step
+from companion.core.formation import GEO, L_ALPHA, leader_geometry_into
 from companion.core.jit import njit
+from companion.core.ocp import reference_into
 from companion.core.params import HeliParams
 from companion.core.state import NU, NX
 
@@ -74,6 +76,8 @@ class SolverConfig:
     integrator_stages: int = 1  # ERK stages: 1 is explicit Euler, as heliform's Eq. (18)
     hpipm_mode: str = "BALANCE"
     compile_flags: str = "-O2"  # acados's default for the generated functions
+    integrator: str = "ERK"  # or "DISCRETE": x + dtau f_c written out, Jacobian by CasADi
+    qp_warm_start: int = 0  # HPIPM's warm start from the last QP solution (0: off)
 
     @property
     def label(self) -> str:
@@ -85,8 +89,12 @@ class SolverConfig:
         }[self.qp_solver]
         if self.cond_n is not None:
             short += f"(N={self.cond_n})"
-        integ = "Euler" if self.integrator_stages == 1 else f"ERK{self.integrator_stages}"
+        if self.integrator == "DISCRETE":
+            integ = "Euler(discrete)"
+        else:
+            integ = "Euler" if self.integrator_stages == 1 else f"ERK{self.integrator_stages}"
         extra = "" if self.hpipm_mode == "BALANCE" else f" {self.hpipm_mode}"
+        extra += f" warm{self.qp_warm_start}" if self.qp_warm_start else ""
         flags = "" if self.compile_flags == "-O2" else f" [{self.compile_flags}]"
         return f"{short} {integ}{extra}{flags}"
 
@@ -310,16 +318,29 @@ def build_solver(
     opts.tf = config.horizon_steps * config.horizon_dt_s
     opts.nlp_solver_type = "SQP_RTI"
     opts.hessian_approx = "GAUSS_NEWTON"
-    opts.integrator_type = "ERK"
-    opts.sim_method_num_stages = solver.integrator_stages
-    opts.sim_method_num_steps = 1
+    if solver.integrator == "DISCRETE":
+        model.disc_dyn_expr = x + config.horizon_dt_s * fc  # Eq. (18)
+        opts.integrator_type = "DISCRETE"
+    else:
+        opts.integrator_type = "ERK"
+        opts.sim_method_num_stages = solver.integrator_stages
+        opts.sim_method_num_steps = 1
+    opts.qp_solver_warm_start = solver.qp_warm_start
     opts.qp_solver = solver.qp_solver
     if solver.cond_n is not None:
         opts.qp_solver_cond_N = solver.cond_n
     opts.hpipm_mode = solver.hpipm_mode
     opts.ext_fun_compile_flags = solver.compile_flags
     opts.print_level = 0
+    # The handover of x0 and every node's parameters in one C call (acados's
+    # "custom update" hook), so Python pays one ctypes call instead of N + 3.
+    opts.custom_update_filename = f"{name}_handover.c"
+    opts.custom_update_header_filename = f"{name}_handover.h"
     export.parent.mkdir(parents=True, exist_ok=True)
+    if fresh:
+        fmt = {"name": name, "NAME": name.upper(), "nx": NX, "np": NP, "n": config.horizon_steps}
+        (export.parent / opts.custom_update_filename).write_text(_CUSTOM_UPDATE_C.format(**fmt))
+        (export.parent / opts.custom_update_header_filename).write_text(_CUSTOM_UPDATE_H.format(**fmt))
     cwd = os.getcwd()
     try:
         # The generator writes c_generated_code-relative files into the cwd.
@@ -336,6 +357,35 @@ def build_solver(
     finally:
         os.chdir(cwd)
     return out
+
+
+_CUSTOM_UPDATE_H = """#ifndef {NAME}_HANDOVER_H
+#define {NAME}_HANDOVER_H
+#include "acados_solver_{name}.h"
+int custom_update_init_function({name}_solver_capsule* capsule);
+int custom_update_function({name}_solver_capsule* capsule, double* data, int data_len);
+int custom_update_terminate_function({name}_solver_capsule* capsule);
+#endif
+"""
+
+# One call hands over a whole update: data = [x0 (NX), p of nodes 0..N (NP each)].
+_CUSTOM_UPDATE_C = """#include "{name}_handover.h"
+#include "acados_c/ocp_nlp_interface.h"
+
+int custom_update_init_function({name}_solver_capsule* capsule) {{ return 0; }}
+
+int custom_update_function({name}_solver_capsule* capsule, double* data, int data_len)
+{{
+    if (data_len != {nx} + ({n} + 1) * {np}) return 1;
+    ocp_nlp_constraints_model_set(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_in, 0, "lbx", data);
+    ocp_nlp_constraints_model_set(capsule->nlp_config, capsule->nlp_dims, capsule->nlp_in, 0, "ubx", data);
+    for (int i = 0; i <= {n}; i++)
+        {name}_acados_update_params(capsule, i, data + {nx} + i * {np}, {np});
+    return 0;
+}}
+
+int custom_update_terminate_function({name}_solver_capsule* capsule) {{ return 0; }}
+"""
 
 
 def _package_version() -> str:
@@ -366,17 +416,29 @@ def _quiet(fn, verbose: bool):
 
 
 @njit
-def pack_parameters(geo, yd, ref, dist, out):
-    """out[i] = [geometry of node i (GEO), y_d (4), ref (6), dist (6)]."""
-    for i in range(out.shape[0]):
+def prepare_into(x, u_prev, have_prev, dt, leaders, leader_rates, yd, obs, hp, xprev, dist, ref, geo, work, data):
+    """Everything an update does before the solver, in one compiled call (as
+    heliform's step kernel does it before C/GMRES): the disturbance observer,
+    the trim at the follower's heading, the leader's geometry at the nodes,
+    then data = [x0, p of every node]. ``obs`` = [force gain, torque gain,
+    force limit, torque limit]."""
+    if have_prev and dt > 0.0:
+        observer_step(xprev, x, u_prev, dt, obs[0], obs[1], obs[2], obs[3], hp, dist, work)
+    for k in range(NX):
+        xprev[k] = x[k]
+        data[k] = x[k]
+    reference_into(hp, x[8], dist, ref)
+    leader_geometry_into(leaders, leader_rates, 0.0, hp, geo)
+    for i in range(geo.shape[1]):
+        o = NX + i * NP
         for k in range(GEO):
-            out[i, P_GEO + k] = geo[i, k]
+            data[o + P_GEO + k] = geo[0, i, k]
         for k in range(N_YD):
-            out[i, P_YD + k] = yd[k]
+            data[o + P_YD + k] = yd[k]
         for k in range(N_REF):
-            out[i, P_REF + k] = ref[k]
+            data[o + P_REF + k] = ref[k]
         for k in range(N_DIST):
-            out[i, P_DIST + k] = dist[k]
+            data[o + P_DIST + k] = dist[k]
 
 
 def wrap(a: float) -> float:
@@ -402,12 +464,13 @@ class AcadosFollower:
     forecast on the horizon grid, the control period.
 
     Around the solver it does what heliform's step kernel does around
-    C/GMRES: the same disturbance observer (``estimator.observer_step``) with
-    the same gains and limits, the trim at the follower's heading under that
-    disturbance (``ocp.reference_into``), the leader's geometry at every node.
-    ``interface``: 'ctypes' sets the stage parameters and x0 through ctypes
-    handles bound once (the fastest Python route this packaging offers);
-    'api' uses ``AcadosOcpSolver.set``/``get`` per stage, as its examples do.
+    C/GMRES, in one compiled call (``prepare_into``): the same disturbance
+    observer with the same gains and limits, the trim at the follower's
+    heading under that disturbance, the leader's geometry at every node.
+    ``interface``: 'handover' passes x0 and all stage parameters in one C call
+    (the custom update compiled into the solver) and binds its ctypes handles
+    once, the fastest Python route this packaging offers; 'api' uses
+    ``AcadosOcpSolver.set``/``get`` per stage, as acados's examples do.
     """
 
     def __init__(
@@ -417,10 +480,10 @@ class AcadosFollower:
         desired: np.ndarray,
         solver: SolverConfig,
         build_dir: Path = BUILD_DIR,
-        interface: str = "ctypes",
+        interface: str = "handover",
     ) -> None:
-        if interface not in ("ctypes", "api"):
-            raise ValueError(f"interface must be 'ctypes' or 'api' (got {interface!r})")
+        if interface not in ("handover", "api"):
+            raise ValueError(f"interface must be 'handover' or 'api' (got {interface!r})")
         self.params = params
         self.config = config
         self.solver_config = solver
@@ -429,23 +492,30 @@ class AcadosFollower:
         self.solver = build_solver(params, config, self.desired, solver, build_dir)
         self.n = config.horizon_steps
         self.hp = params.packed
-        self.P = np.zeros((self.n + 1, NP))
+        self.data = np.zeros(NX + (self.n + 1) * NP)
+        self.P = self.data[NX:].reshape(self.n + 1, NP)
         self.geo = np.zeros((1, self.n + 1, GEO))
         self.ref = np.zeros(N_REF)
         self.dist = np.zeros(N_DIST)
         self.xprev = np.zeros(NX)
         self.have_prev = False
         self.u = params.hover_input.copy()
-        self.obs_work = np.zeros((2, NX))
-        self.x0 = np.zeros(NX)
+        self.work = np.zeros((2, NX))
         self._time = np.zeros(1)
-        self._status = 0
         self.started = False
-        # The observer's settings as the C/GMRES controller packs them.
-        self.obs_tc_f = config.observer_time_constant_s
-        self.obs_tc_t = config.observer_torque_time_constant_s
-        self.obs_lim_f = 0.5 * params.mass_kg * params.gravity_mps2
-        self.obs_lim_t = 0.5 * float(np.max(np.abs(params.limits.upper[:2])))
+        dt = 0.01
+        tc_t = config.observer_torque_time_constant_s
+        # The observer's settings as the C/GMRES controller packs them; gains
+        # for the period of the first update, recomputed if it changes.
+        self._obs_dt = dt
+        self.obs = np.array(
+            [
+                min(1.0, dt / config.observer_time_constant_s) if config.offset_free else 0.0,
+                min(1.0, dt / tc_t) if (tc_t > 0.0 and config.offset_free) else 0.0,
+                0.5 * params.mass_kg * params.gravity_mps2,
+                0.5 * float(np.max(np.abs(params.limits.upper[:2]))),
+            ]
+        )
         self._bind()
 
     def _bind(self) -> None:
@@ -453,23 +523,21 @@ class AcadosFollower:
         lib = s.shared_lib
         name = s.model_name
         vp, dp, cp = ctypes.c_void_p, ctypes.POINTER(ctypes.c_double), ctypes.c_char_p
-        self._c_params = getattr(lib, f"{name}_acados_update_params")
-        self._c_params.argtypes = [vp, ctypes.c_int, dp, ctypes.c_int]
-        self._c_params.restype = ctypes.c_int
+        self._c_handover = getattr(lib, f"{name}_acados_custom_update")
+        self._c_handover.argtypes = [vp, dp, ctypes.c_int]
+        self._c_handover.restype = ctypes.c_int
         self._c_solve = getattr(lib, f"{name}_acados_solve")
         self._c_solve.argtypes = [vp]
         self._c_solve.restype = ctypes.c_int
-        self._c_bounds = lib.ocp_nlp_constraints_model_set
-        self._c_bounds.argtypes = [vp, vp, vp, ctypes.c_int, cp, vp]
         self._c_out_get = lib.ocp_nlp_out_get
         self._c_out_get.argtypes = [vp, vp, vp, ctypes.c_int, cp, vp]
         self._c_get = lib.ocp_nlp_get
         self._c_get.argtypes = [vp, vp, cp, vp]
         self._capsule = vp(s.capsule)
         self._cfg, self._dims = vp(s.nlp_config), vp(s.nlp_dims)
-        self._in, self._out, self._solver = vp(s.nlp_in), vp(s.nlp_out), vp(s.nlp_solver)
-        self._p_rows = [self.P[i].ctypes.data_as(dp) for i in range(self.n + 1)]
-        self._x0_ptr = vp(self.x0.ctypes.data)
+        self._out, self._solver = vp(s.nlp_out), vp(s.nlp_solver)
+        self._data_ptr = self.data.ctypes.data_as(dp)
+        self._data_len = ctypes.c_int(self.data.size)
         self._u_ptr = vp(self.u.ctypes.data)
         self._time_ptr = vp(self._time.ctypes.data)
 
@@ -487,29 +555,30 @@ class AcadosFollower:
     ) -> tuple[np.ndarray, AcadosStats]:
         """The input to apply now. ``leaders``/``leader_rates``: (1, N+1, 12),
         the leader's forecast on the horizon grid t + k dtau."""
-        from companion.core.estimator import observer_step
-        from companion.core.formation import leader_geometry_into
-        from companion.core.ocp import reference_into
-
-        if self.have_prev and dt > 0.0:
-            gain_f = min(1.0, dt / self.obs_tc_f)
-            gain_t = min(1.0, dt / self.obs_tc_t) if self.obs_tc_t > 0.0 else 0.0
-            observer_step(
-                self.xprev, x, self.u, dt, gain_f, gain_t, self.obs_lim_f, self.obs_lim_t, self.hp, self.dist, self.obs_work
-            )
-        self.xprev[:] = x
+        if dt != self._obs_dt:
+            self._regain(dt)
+        prepare_into(
+            x,
+            self.u,
+            self.have_prev,
+            dt,
+            leaders,
+            leader_rates,
+            self.desired,
+            self.obs,
+            self.hp,
+            self.xprev,
+            self.dist,
+            self.ref,
+            self.geo,
+            self.work,
+            self.data,
+        )
         self.have_prev = True
-        reference_into(self.hp, x[8], self.dist, self.ref)
-        leader_geometry_into(leaders, leader_rates, 0.0, self.hp, self.geo)
-        pack_parameters(self.geo[0], self.desired, self.ref, self.dist, self.P)
         if not self.started:
             self._start(x)
-        self.x0[:] = x
-        if self.interface == "ctypes":
-            for i in range(self.n + 1):
-                self._c_params(self._capsule, i, self._p_rows[i], NP)
-            self._c_bounds(self._cfg, self._dims, self._in, 0, b"lbx", self._x0_ptr)
-            self._c_bounds(self._cfg, self._dims, self._in, 0, b"ubx", self._x0_ptr)
+        if self.interface == "handover":
+            self._c_handover(self._capsule, self._data_ptr, self._data_len)
             t0 = time.perf_counter()
             status = self._c_solve(self._capsule)
             t1 = time.perf_counter()
@@ -518,18 +587,25 @@ class AcadosFollower:
             s = self.solver
             for i in range(self.n + 1):
                 s.set(i, "p", self.P[i])
-            s.set(0, "lbx", self.x0)
-            s.set(0, "ubx", self.x0)
+            s.set(0, "lbx", self.data[:NX])
+            s.set(0, "ubx", self.data[:NX])
             t0 = time.perf_counter()
             status = s.solve()
             t1 = time.perf_counter()
             self.u[:] = s.get(0, "u")
         return self.u.copy(), AcadosStats(0.0, t1 - t0, status, 0)
 
+    def _regain(self, dt: float) -> None:
+        c = self.config
+        self._obs_dt = dt
+        self.obs[0] = min(1.0, dt / c.observer_time_constant_s) if c.offset_free else 0.0
+        tc_t = c.observer_torque_time_constant_s
+        self.obs[1] = min(1.0, dt / tc_t) if (tc_t > 0.0 and c.offset_free) else 0.0
+
     def last_stats(self, stats: AcadosStats) -> AcadosStats:
         """Fill acados's own time and QP iterations of the last solve into
         ``stats`` (read after the timed update, not inside it)."""
         self._c_get(self._cfg, self._solver, b"time_tot", self._time_ptr)
         stats.time_tot_s = float(self._time[0])
-        stats.qp_iterations = int(self.solver.get_stats("statistics")[2, -1])
+        stats.qp_iterations = int(self.solver.get_stats("qp_iter")[-1])
         return stats
