@@ -46,10 +46,10 @@ DESIRED = np.array([3.0, math.pi, 0.0, 0.0])  # l [m], alpha [rad], z [m], yaw r
 SCENARIOS = ("hover", "line")
 LINE_SPEED_MPS = 1.0
 SETTLED_M = 0.05
+NAME_WIDTH = 56
 # Errors closer than this are equal: a tenth of a millimetre is far below
 # what a formation of model helicopters can hold or measure.
 ERROR_EQUAL_M = 1e-4
-NATIVE_FLAGS = "-O3 -march=native -ffast-math"
 # Table I's count for l-alpha at k_max = 2, N_t = 20 (Saffarian & Fahimi).
 TABLE_I_L_ALPHA_K2_N20 = 82339
 
@@ -58,7 +58,7 @@ def solver_grid(available: tuple[str, ...], horizon_steps: int) -> list:
     """Every acados configuration tried: each QP solver this build has, partial
     condensing at a few horizons, explicit Euler (heliform's Eq. 18) and ERK
     with 2 and 4 stages."""
-    from benchmarks.acados.formation_ocp import SolverConfig
+    from benchmarks.acados.formation_ocp import NATIVE_FLAGS, SolverConfig
 
     qps: list[tuple[str, int | None]] = []
     for qp in available:
@@ -158,6 +158,8 @@ class Lane:
     yaw_error_rad: list = field(default_factory=list)
     failures: int = 0
     qp_iterations: list = field(default_factory=list)
+    lin_us: list = field(default_factory=list)  # acados: linearization (integrator and cost derivatives)
+    qp_us: list = field(default_factory=list)  # acados: the QP (condensing and solver)
 
 
 def _step(lane: Lane, params: HeliParams, scenario: str, trim: np.ndarray, dt: float, timer: _KernelTimer) -> None:
@@ -180,6 +182,8 @@ def _step(lane: Lane, params: HeliParams, scenario: str, trim: np.ndarray, dt: f
         lane.solver_us.append(st.time_tot_s * 1e6)
         lane.call_us.append(st.solve_call_s * 1e6)
         lane.qp_iterations.append(st.qp_iterations)
+        lane.lin_us.append(st.time_lin_s * 1e6)
+        lane.qp_us.append(st.time_qp_s * 1e6)
         lane.failures += 0 if st.status == 0 else 1
     lane.x = transition(lane.x, u, params, dt)
     lane.t += dt
@@ -215,6 +219,8 @@ def _summary(lane: Lane, dt: float, settle_s: float) -> dict:
         "settle_time_s": settled,
         "failures": lane.failures,
         "qp_iterations_median": float(np.median(lane.qp_iterations[1:])) if lane.qp_iterations else None,
+        "acados_lin_median_us": float(np.median(lane.lin_us[1:])) if lane.lin_us else None,
+        "acados_qp_median_us": float(np.median(lane.qp_us[1:])) if lane.qp_us else None,
     }
 
 
@@ -312,7 +318,7 @@ def verdict(rows: list[dict]) -> dict:
 
 def format_table(result: dict) -> str:
     head = (
-        f"{'controller':42} {'solver us':>9} {'p99':>7} {'call us':>8} {'whole us':>9} {'p99':>7} "
+        f"{'controller':{NAME_WIDTH}} {'solver us':>9} {'p99':>7} {'call us':>8} {'whole us':>9} {'p99':>7} "
         f"{'RMS m':>8} {'max m':>8} {'yaw deg':>7} {'settle s':>8} {'QP it':>5} {'fail':>4}"
     )
     lines = [
@@ -326,7 +332,8 @@ def format_table(result: dict) -> str:
     for r in result["rows"]:
         qp = "" if r["qp_iterations_median"] is None else f"{r['qp_iterations_median']:.0f}"
         lines.append(
-            f"{r['name']:42} {r['solver_median_us']:9.1f} {r['solver_p99_us']:7.1f} {r['call_median_us']:8.1f} "
+            f"{r['name']:{NAME_WIDTH}} {r['solver_median_us']:9.1f} {r['solver_p99_us']:7.1f} "
+            f"{r['call_median_us']:8.1f} "
             f"{r['whole_median_us']:9.1f} {r['whole_p99_us']:7.1f} {r['rms_error_m']:8.1e} {r['max_error_m']:8.1e} "
             f"{r['max_yaw_error_deg']:7.3f} {r['settle_time_s']:8.2f} {qp:>5} {r['failures']:4d}"
         )

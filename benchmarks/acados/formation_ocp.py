@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -60,6 +61,9 @@ NP = P_DIST + N_DIST
 
 BUILD_DIR = Path(__file__).resolve().parent / "build"
 
+# The generated functions compiled as numba compiles heliform's kernels: for
+# this CPU, with reassociation.
+NATIVE_FLAGS = "-O3 -march=native -ffast-math"
 QP_SOLVERS = ("FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM", "FULL_CONDENSING_QPOASES", "FULL_CONDENSING_DAQP")
 
 
@@ -95,7 +99,7 @@ class SolverConfig:
             integ = "Euler" if self.integrator_stages == 1 else f"ERK{self.integrator_stages}"
         extra = "" if self.hpipm_mode == "BALANCE" else f" {self.hpipm_mode}"
         extra += f" warm{self.qp_warm_start}" if self.qp_warm_start else ""
-        flags = "" if self.compile_flags == "-O2" else f" [{self.compile_flags}]"
+        flags = {"-O2": "", NATIVE_FLAGS: " native"}.get(self.compile_flags, f" [{self.compile_flags}]")
         return f"{short} {integ}{extra}{flags}"
 
 
@@ -239,7 +243,11 @@ def weights(params: HeliParams, config: ControllerConfig, desired: np.ndarray) -
 
 
 def _key(params: HeliParams, config: ControllerConfig, desired: np.ndarray, solver: SolverConfig, version: str) -> str:
-    src = Path(__file__).read_bytes()
+    """What the generated code depends on: the numbers, the options, the
+    packaging's version and the source of the functions that build it."""
+    src = "".join(
+        inspect.getsource(f) for f in (casadi_fc, casadi_l_alpha_error, casadi_regularization, weights, build_solver)
+    )
     blob = json.dumps(
         {
             "params": params.packed.tolist(),
@@ -248,11 +256,13 @@ def _key(params: HeliParams, config: ControllerConfig, desired: np.ndarray, solv
             "desired": np.asarray(desired, dtype=float).tolist(),
             "solver": asdict(solver),
             "acados": version,
+            "layout": [GEO, NP, NX, NU],
+            "source": src + _CUSTOM_UPDATE_C + _CUSTOM_UPDATE_H,
         },
         sort_keys=True,
         default=str,
     ).encode()
-    return hashlib.sha256(blob + src).hexdigest()[:12]
+    return hashlib.sha256(blob).hexdigest()[:12]
 
 
 def build_solver(
@@ -449,10 +459,12 @@ class AcadosStats:
     """What one acados update did: its own total time, the solve() call timed
     from Python, the QP's status and iterations."""
 
-    __slots__ = ("qp_iterations", "solve_call_s", "status", "time_tot_s")
+    __slots__ = ("qp_iterations", "solve_call_s", "status", "time_lin_s", "time_qp_s", "time_tot_s")
 
     def __init__(self, time_tot_s: float, solve_call_s: float, status: int, qp_iterations: int) -> None:
         self.time_tot_s = time_tot_s
+        self.time_lin_s = 0.0
+        self.time_qp_s = 0.0
         self.solve_call_s = solve_call_s
         self.status = status
         self.qp_iterations = qp_iterations
@@ -607,5 +619,9 @@ class AcadosFollower:
         ``stats`` (read after the timed update, not inside it)."""
         self._c_get(self._cfg, self._solver, b"time_tot", self._time_ptr)
         stats.time_tot_s = float(self._time[0])
+        self._c_get(self._cfg, self._solver, b"time_lin", self._time_ptr)
+        stats.time_lin_s = float(self._time[0])
+        self._c_get(self._cfg, self._solver, b"time_qp", self._time_ptr)
+        stats.time_qp_s = float(self._time[0])
         stats.qp_iterations = int(self.solver.get_stats("qp_iter")[-1])
         return stats
