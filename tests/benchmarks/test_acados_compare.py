@@ -130,3 +130,18 @@ def test_short_closed_loop_comparison_converges_and_lists_every_configuration():
         assert 0.0 < r["solver_median_us"] <= r["solver_p99_us"]
         assert r["whole_median_us"] >= r["solver_median_us"] * 0.9, name
     assert result["verdict"]["acados_fastest_whole"] in rows
+
+
+def test_the_grid_covers_every_qp_solver_condensing_and_integrator_of_the_build():
+    from benchmarks.acados.formation_ocp import available_qp_solvers
+
+    available = available_qp_solvers()
+    assert {"FULL_CONDENSING_HPIPM", "PARTIAL_CONDENSING_HPIPM"} <= set(available)
+    grid = compare.solver_grid(available, 20)
+    labels = [c.label for c in grid]
+    assert len(labels) == len(set(labels)), "two configurations share a label"
+    assert {c.qp_solver for c in grid} == set(available)
+    assert {c.cond_n for c in grid if c.qp_solver == "PARTIAL_CONDENSING_HPIPM"} >= {2, 5, 10, 20}
+    assert {c.integrator_stages for c in grid if c.integrator == "ERK"} == {1, 2, 4}
+    assert any(c.integrator == "DISCRETE" for c in grid)
+    assert {c.hpipm_mode for c in grid} >= {"BALANCE", "SPEED", "SPEED_ABS"}
