@@ -38,11 +38,15 @@ import numpy as np
 
 from companion.core.design import ControllerConfig, make_controller
 from companion.core.dynamics import hover_trim
-from companion.core.formation import L_ALPHA, formation_output
+from companion.core.formation import L_ALPHA, L_L, formation_output, leader_geometry
 from companion.core.params import HeliParams
 from companion.core.prediction import constant_velocity_forecast
 
 DESIRED = np.array([3.0, math.pi, 0.0, 0.0])  # l [m], alpha [rad], z [m], yaw relative [rad]
+# l-l: 3 m from both leaders (3 m apart), level with them (beta = 90 deg).
+DESIRED_LL = np.array([3.0, 3.0, math.pi / 2, 0.0])
+LEADER_SEPARATION_M = 3.0
+SCHEMES = {"l-alpha": L_ALPHA, "l-l": L_L}
 SCENARIOS = ("hover", "line")
 LINE_SPEED_MPS = 1.0
 SETTLED_M = 0.05
@@ -88,6 +92,22 @@ def solver_grid(available: tuple[str, ...], horizon_steps: int) -> list:
     return grid
 
 
+def short_grid(available: tuple[str, ...]) -> list:
+    """The defaults per QP solver with explicit Euler, and the two fastest
+    configurations of the full grid (for ``--quick`` and for l-l)."""
+    from benchmarks.acados.formation_ocp import NATIVE_FLAGS, SolverConfig
+
+    grid = [SolverConfig(qp_solver=qp, cond_n=5 if qp.startswith("PARTIAL") else None) for qp in available]
+    for qp, n in (("FULL_CONDENSING_HPIPM", None), ("PARTIAL_CONDENSING_HPIPM", 5)):
+        if qp in available:
+            grid.append(
+                SolverConfig(
+                    qp_solver=qp, cond_n=n, hpipm_mode="SPEED_ABS", integrator="DISCRETE", compile_flags=NATIVE_FLAGS
+                )
+            )
+    return grid
+
+
 def leader_state(scenario: str, trim: np.ndarray, t: float) -> np.ndarray:
     """The leader at time t: hovering at its trim, or flying north at 1 m/s
     with its hover attitude (a kinematic leader, identical for every lane)."""
@@ -98,10 +118,28 @@ def leader_state(scenario: str, trim: np.ndarray, t: float) -> np.ndarray:
     return x
 
 
-def follower_start(trim: np.ndarray) -> np.ndarray:
-    """1 m and 30 deg off the slot 3 m behind the leader (the bench's start)."""
+def leader_states(scheme: int, scenario: str, trim: np.ndarray, t: float) -> np.ndarray:
+    """(n_leaders, 12): for l-l a second leader 3 m east of the first, flying with it."""
+    first = leader_state(scenario, trim, t)
+    if scheme != L_L:
+        return first[None]
+    second = first.copy()
+    second[1] += LEADER_SEPARATION_M
+    return np.stack([first, second])
+
+
+def desired_outputs(scheme: int) -> np.ndarray:
+    return DESIRED_LL if scheme == L_L else DESIRED
+
+
+def follower_start(trim: np.ndarray, scheme: int = L_ALPHA) -> np.ndarray:
+    """1 m and 30 deg off the slot (the starts of ``heliform-companion bench``)."""
     x = trim.copy()
-    x[0], x[1], x[8] = -3.0 + 0.7071, 0.7071, math.radians(30)
+    if scheme == L_L:
+        x[0], x[1] = -3.0 * math.sqrt(3.0) / 2.0 + 0.7071, 1.5 + 0.7071
+    else:
+        x[0], x[1] = -3.0 + 0.7071, 0.7071
+    x[8] = math.radians(30)
     return x
 
 
@@ -111,6 +149,27 @@ def slot_distance_m(y: np.ndarray, desired: np.ndarray) -> float:
     dx = y[0] * math.cos(y[1]) - desired[0] * math.cos(desired[1])
     dy = y[0] * math.sin(y[1]) - desired[0] * math.sin(desired[1])
     return math.sqrt(dx * dx + dy * dy + (y[2] - desired[2]) ** 2)
+
+
+def _l_l_point(geo: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The point at distances y[0], y[1] from the leaders' control points and
+    at angle y[2] about their axis (Eqs. 13-16 inverted)."""
+    g1, g2 = geo[0, :3], geo[1, :3]
+    c = g2 - g1
+    l12 = float(np.linalg.norm(c))
+    c = c / l12
+    n = np.array([-c[1], c[0], 0.0])
+    n /= np.linalg.norm(n)
+    m = np.cross(c, n)
+    along = (y[0] ** 2 - y[1] ** 2 + l12**2) / (2.0 * l12)
+    rho = math.sqrt(max(y[0] ** 2 - along**2, 0.0))
+    return g1 + along * c + rho * (math.cos(y[2]) * m + math.sin(y[2]) * n)
+
+
+def slot_distance_l_l_m(y: np.ndarray, desired: np.ndarray, geo: np.ndarray) -> float:
+    """The follower's control point against its l-l slot, both rebuilt from
+    the outputs and the leaders' control points."""
+    return float(np.linalg.norm(_l_l_point(geo, y) - _l_l_point(geo, desired)))
 
 
 class _KernelTimer:
@@ -167,7 +226,8 @@ def _step(lane: Lane, params: HeliParams, scenario: str, trim: np.ndarray, dt: f
 
     ctl = lane.controller
     cfg = lane.settings["config"]
-    leader = leader_state(scenario, trim, lane.t)
+    scheme = lane.settings["scheme"]
+    leader = leader_states(scheme, scenario, trim, lane.t)
     t0 = time.perf_counter()
     nodes, rates = constant_velocity_forecast(leader, cfg.horizon_steps, cfg.horizon_dt_s)
     u, st = ctl.update(lane.t, lane.x, nodes, dt, leader_rates=rates)
@@ -187,9 +247,14 @@ def _step(lane: Lane, params: HeliParams, scenario: str, trim: np.ndarray, dt: f
         lane.failures += 0 if st.status == 0 else 1
     lane.x = transition(lane.x, u, params, dt)
     lane.t += dt
-    y, _ = formation_output(L_ALPHA, lane.x, leader_state(scenario, trim, lane.t)[None], params, True)
-    lane.error_m.append(slot_distance_m(y, DESIRED))
-    lane.yaw_error_rad.append(math.remainder(y[3] - DESIRED[3], 2.0 * math.pi))
+    leaders = leader_states(scheme, scenario, trim, lane.t)
+    y, _ = formation_output(scheme, lane.x, leaders, params, True)
+    desired = desired_outputs(scheme)
+    if scheme == L_L:
+        lane.error_m.append(slot_distance_l_l_m(y, desired, leader_geometry(leaders, params)))
+    else:
+        lane.error_m.append(slot_distance_m(y, desired))
+    lane.yaw_error_rad.append(math.remainder(y[3] - desired[3], 2.0 * math.pi))
 
 
 def _summary(lane: Lane, dt: float, settle_s: float) -> dict:
@@ -235,6 +300,7 @@ def run(
     dt: float = 0.01,
     build_dir: Path | None = None,
     progress: bool = False,
+    scheme: str = "l-alpha",
 ) -> dict:
     """Fly every lane for ``duration_s`` and summarize; see the module docstring."""
     from benchmarks.acados.formation_ocp import BUILD_DIR, AcadosFollower, _package_version, available_qp_solvers
@@ -242,6 +308,11 @@ def run(
 
     if scenario not in SCENARIOS:
         raise ValueError(f"unknown scenario {scenario!r}; expected one of {SCENARIOS}")
+    if scheme not in SCHEMES:
+        raise ValueError(f"unknown scheme {scheme!r}; expected one of {tuple(SCHEMES)}")
+    sid = SCHEMES[scheme]
+    desired = desired_outputs(sid)
+    sep = LEADER_SEPARATION_M if sid == L_L else None
     params = load_heli_params()
     base = ControllerConfig()
     trim = hover_trim(params).state
@@ -251,18 +322,20 @@ def run(
     lanes: list[Lane] = []
     for k in heliform_k_max:
         cfg = replace(base, k_max=k)
-        ctl = make_controller(params, cfg, L_ALPHA, DESIRED)
+        ctl = make_controller(params, cfg, sid, desired, sep)
         name = f"heliform C/GMRES k_max={k}" + (" (default)" if k == base.k_max else "")
-        lanes.append(Lane(name, "heliform", ctl, follower_start(trim), {"config": cfg}))
+        lanes.append(Lane(name, "heliform", ctl, follower_start(trim, sid), {"config": cfg, "scheme": sid}))
     t_build = time.perf_counter()
     pairs = [(sc, "handover") for sc in configs] + ([(configs[0], "api")] if api_lane and configs else [])
     for sc, interface in pairs:
         if progress:
             print(f"  acados {sc.label} ({interface}) ...", file=sys.stderr, flush=True)
-        ctl = AcadosFollower(params, base, DESIRED, sc, build_dir or BUILD_DIR, interface=interface)
+        ctl = AcadosFollower(
+            params, base, desired, sc, build_dir or BUILD_DIR, interface=interface, scheme=sid, leader_separation_m=sep
+        )
         name = f"acados {sc.label}" + ("" if interface == "handover" else " [Python API]")
-        settings = {"config": base, "solver": sc, "interface": interface}
-        lanes.append(Lane(name, "acados", ctl, follower_start(trim), settings))
+        settings = {"config": base, "solver": sc, "interface": interface, "scheme": sid}
+        lanes.append(Lane(name, "acados", ctl, follower_start(trim, sid), settings))
     build_s = time.perf_counter() - t_build
     steps = round(duration_s / dt)
     t0 = time.perf_counter()
@@ -281,6 +354,7 @@ def run(
         "python": platform.python_version(),
         "acados_package": f"comma-deps-acados {_package_version()}",
         "qp_solvers_in_build": list(available),
+        "scheme": scheme,
         "scenario": scenario,
         "duration_s": duration_s,
         "settle_s": settle_s,
@@ -322,7 +396,8 @@ def format_table(result: dict) -> str:
         f"{'RMS m':>8} {'max m':>8} {'yaw deg':>7} {'settle s':>8} {'QP it':>5} {'fail':>4}"
     )
     lines = [
-        f"heliform C/GMRES vs acados SQP-RTI ({result['acados_package']}), l-alpha, N = {result['horizon']['steps']}, "
+        f"heliform C/GMRES vs acados SQP-RTI ({result['acados_package']}), {result['scheme']}, "
+        f"N = {result['horizon']['steps']}, "
         f"dtau = {result['horizon']['dtau_s']} s, leader: {result['scenario']}; {result['duration_s']:g} s flights, "
         f"errors after {result['settle_s']:g} s",
         f"Python {result['python']}, {result['machine']}; lanes interleaved every {result['block_periods']} periods",
@@ -354,10 +429,18 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.acados.compare", description=__doc__.splitlines()[0])
     parser.add_argument("--json", metavar="PATH", help="also write the result as JSON to PATH")
     parser.add_argument("--scenario", choices=(*SCENARIOS, "all"), default="all", help="the leader (default: all)")
+    parser.add_argument(
+        "--scheme",
+        choices=(*SCHEMES, "all"),
+        default="all",
+        help="the formation outputs (default: all; l-l with the short grid of --quick)",
+    )
     parser.add_argument("--duration", type=float, default=20.0, metavar="S", help="simulated seconds (default 20)")
     parser.add_argument("--settle", type=float, default=10.0, metavar="S", help="errors after S seconds (default 10)")
     parser.add_argument("--block", type=int, default=10, metavar="K", help="periods per turn of a lane (default 10)")
-    parser.add_argument("--quick", action="store_true", help="one acados configuration per QP solver, Euler only")
+    parser.add_argument(
+        "--quick", action="store_true", help="acados's defaults per QP solver and its two fastest configurations"
+    )
     parser.add_argument(
         "--no-python-api",
         action="store_true",
@@ -373,23 +456,24 @@ def main(argv: list[str] | None = None) -> int:
     from benchmarks.acados.formation_ocp import AcadosUnavailable, available_qp_solvers
 
     try:
-        configs = None
-        if args.quick:
-            configs = [c for c in solver_grid(available_qp_solvers(), 20) if c.integrator_stages == 1]
+        short = short_grid(available_qp_solvers())
         results = []
-        for scenario in SCENARIOS if args.scenario == "all" else (args.scenario,):
-            result = run(
-                scenario,
-                args.duration,
-                args.settle,
-                args.block,
-                configs,
-                api_lane=not args.no_python_api,
-                progress=True,
-            )
-            print(format_table(result))
-            print()
-            results.append(result)
+        for scheme in SCHEMES if args.scheme == "all" else (args.scheme,):
+            configs = short if (args.quick or scheme == "l-l") else None
+            for scenario in SCENARIOS if args.scenario == "all" else (args.scenario,):
+                result = run(
+                    scenario,
+                    args.duration,
+                    args.settle,
+                    args.block,
+                    configs,
+                    api_lane=not args.no_python_api,
+                    progress=True,
+                    scheme=scheme,
+                )
+                print(format_table(result))
+                print()
+                results.append(result)
     except AcadosUnavailable as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -44,7 +44,7 @@ import numpy as np
 
 from companion.core.design import ControllerConfig, output_weights
 from companion.core.estimator import observer_step
-from companion.core.formation import GEO, L_ALPHA, leader_geometry_into
+from companion.core.formation import GEO, L_ALPHA, L_L, leader_geometry_into
 from companion.core.jit import njit
 from companion.core.ocp import reference_into
 from companion.core.params import HeliParams
@@ -58,6 +58,15 @@ P_YD = P_GEO + GEO
 P_REF = P_YD + N_YD
 P_DIST = P_REF + N_REF
 NP = P_DIST + N_DIST
+# l-l: the second leader's geometry follows.
+P_GEO2 = NP
+NP_LL = P_GEO2 + GEO
+
+
+def n_params(scheme: int) -> int:
+    """Stage parameters of a scheme's OCP."""
+    return NP_LL if scheme == L_L else NP
+
 
 BUILD_DIR = Path(__file__).resolve().parent / "build"
 
@@ -192,9 +201,8 @@ def casadi_fc(ca, x, u, dist, params: HeliParams):
     return ca.vertcat(vx, vy, vz, ax, ay, az, dphi, dtheta, dpsi, dw)
 
 
-def casadi_l_alpha_error(ca, x, p, params: HeliParams):
-    """e = g(x) - y_d of Eqs. (7)-(11) (l-alpha, yaw relative to the leader's),
-    angle errors wrapped; the leader's geometry and y_d come from ``p``."""
+def _control_point(ca, x, params: HeliParams):
+    """p + R_IB d (Eq. 8's control point), as ``formation.control_point_into``."""
     phi, theta, psi = x[6], x[7], x[8]
     cf, sf = ca.cos(phi), ca.sin(phi)
     ct, st = ca.cos(theta), ca.sin(theta)
@@ -203,6 +211,18 @@ def casadi_l_alpha_error(ca, x, p, params: HeliParams):
     pcx = x[0] + ct * cp * dx + (sf * st * cp - cf * sp) * dy + (cf * st * cp + sf * sp) * dz
     pcy = x[1] + ct * sp * dx + (sf * st * sp + cf * cp) * dy + (cf * st * sp - sf * cp) * dz
     pcz = x[2] - st * dx + sf * ct * dy + cf * ct * dz
+    return pcx, pcy, pcz
+
+
+def _wrapped(ca, a):
+    return ca.atan2(ca.sin(a), ca.cos(a))
+
+
+def casadi_l_alpha_error(ca, x, p, params: HeliParams):
+    """e = g(x) - y_d of Eqs. (7)-(11) (l-alpha, yaw relative to the leader's),
+    angle errors wrapped; the leader's geometry and y_d come from ``p``."""
+    psi = x[8]
+    pcx, pcy, pcz = _control_point(ca, x, params)
     g = p[P_GEO : P_GEO + GEO]
     yd = p[P_YD : P_YD + N_YD]
     c1, s1 = g[3], g[4]
@@ -215,22 +235,57 @@ def casadi_l_alpha_error(ca, x, p, params: HeliParams):
     e_l = ca.sqrt(px * px + py * py) - yd[0]
     e_alpha = ca.atan2(py * ca_d - px * sa_d, px * ca_d + py * sa_d)
     e_z = rz - yd[2]
-    dpsi = psi - g[8] - yd[3]
-    e_psi = ca.atan2(ca.sin(dpsi), ca.cos(dpsi))
+    e_psi = _wrapped(ca, psi - g[8] - yd[3])
     return ca.vertcat(e_l, e_alpha, e_z, e_psi)
 
 
-def casadi_regularization(ca, x, p):
-    """The state terms of ``ocp._regularization``: velocity about the leader's,
-    roll/pitch about trim, body rates about zero."""
+def casadi_l_l_error(ca, x, p, params: HeliParams):
+    """e = g(x) - y_d of Eqs. (12)-(17) (l-l, yaw relative to leader 1's):
+    the distances to both leaders' control points and the signed angle beta
+    about their axis, as ``formation.output_frame`` computes them."""
+    pcx, pcy, pcz = _control_point(ca, x, params)
+    g1 = p[P_GEO : P_GEO + GEO]
+    g2 = p[P_GEO2 : P_GEO2 + GEO]
+    yd = p[P_YD : P_YD + N_YD]
+    ax, ay, az = pcx - g1[0], pcy - g1[1], pcz - g1[2]
+    bx, by, bz = pcx - g2[0], pcy - g2[1], pcz - g2[2]
+    # Eqs. (15)-(16), signed: c = unit l12, n = e_z x c, m = c x n.
+    cx, cy, cz = g2[0] - g1[0], g2[1] - g1[1], g2[2] - g1[2]
+    lc = ca.sqrt(cx * cx + cy * cy + cz * cz)
+    cx, cy, cz = cx / lc, cy / lc, cz / lc
+    nx, ny = -cy, cx
+    mx, my, mz = -cz * ny, cz * nx, cx * ny - cy * nx
+    sb = ax * nx + ay * ny
+    cb = ax * mx + ay * my + az * mz
+    cd, sd = ca.cos(yd[2]), ca.sin(yd[2])
+    e_la = ca.sqrt(ax * ax + ay * ay + az * az) - yd[0]
+    e_lb = ca.sqrt(bx * bx + by * by + bz * bz) - yd[1]
+    e_beta = ca.atan2(sb * cd - cb * sd, cb * cd + sb * sd)
+    e_psi = _wrapped(ca, x[8] - g1[8] - yd[3])
+    return ca.vertcat(e_la, e_lb, e_beta, e_psi)
+
+
+def casadi_regularization(ca, x, p, two_leaders: bool = False):
+    """The state terms of ``ocp._regularization``: velocity about the leader's
+    (the leaders' mean with two), roll/pitch about trim, body rates about zero."""
     g = p[P_GEO : P_GEO + GEO]
     ref = p[P_REF : P_REF + N_REF]
-    return ca.vertcat(x[3] - g[5], x[4] - g[6], x[5] - g[7], x[6] - ref[4], x[7] - ref[5], x[9], x[10], x[11])
+    v = [g[5 + k] for k in range(3)]
+    if two_leaders:
+        g2 = p[P_GEO2 : P_GEO2 + GEO]
+        v = [0.5 * (g[5 + k] + g2[5 + k]) for k in range(3)]
+    return ca.vertcat(x[3] - v[0], x[4] - v[1], x[5] - v[2], x[6] - ref[4], x[7] - ref[5], x[9], x[10], x[11])
 
 
-def weights(params: HeliParams, config: ControllerConfig, desired: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def weights(
+    params: HeliParams,
+    config: ControllerConfig,
+    desired: np.ndarray,
+    scheme: int = L_ALPHA,
+    leader_separation_m: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
     """(W of a stage, W_e of the terminal node) over the least-squares residuals."""
-    q = output_weights(config, L_ALPHA, desired)
+    q = output_weights(config, scheme, desired, leader_separation_m)
     reg = np.array([config.w_velocity] * 3 + [config.w_attitude] * 2 + [config.w_rate] * 3)
     w = np.zeros((4 + 8 + NU, 4 + 8 + NU))
     w[:4, :4] = q
@@ -242,11 +297,28 @@ def weights(params: HeliParams, config: ControllerConfig, desired: np.ndarray) -
     return w, we
 
 
-def _key(params: HeliParams, config: ControllerConfig, desired: np.ndarray, solver: SolverConfig, version: str) -> str:
+def _key(
+    params: HeliParams,
+    config: ControllerConfig,
+    desired: np.ndarray,
+    solver: SolverConfig,
+    version: str,
+    scheme: int,
+    leader_separation_m: float | None,
+) -> str:
     """What the generated code depends on: the numbers, the options, the
     packaging's version and the source of the functions that build it."""
     src = "".join(
-        inspect.getsource(f) for f in (casadi_fc, casadi_l_alpha_error, casadi_regularization, weights, build_solver)
+        inspect.getsource(f)
+        for f in (
+            casadi_fc,
+            _control_point,
+            casadi_l_alpha_error,
+            casadi_l_l_error,
+            casadi_regularization,
+            weights,
+            build_solver,
+        )
     )
     blob = json.dumps(
         {
@@ -256,7 +328,9 @@ def _key(params: HeliParams, config: ControllerConfig, desired: np.ndarray, solv
             "desired": np.asarray(desired, dtype=float).tolist(),
             "solver": asdict(solver),
             "acados": version,
-            "layout": [GEO, NP, NX, NU],
+            "layout": [GEO, NP, NP_LL, NX, NU],
+            "scheme": scheme,
+            "leader_separation_m": leader_separation_m,
             "source": src + _CUSTOM_UPDATE_C + _CUSTOM_UPDATE_H,
         },
         sort_keys=True,
@@ -272,15 +346,20 @@ def build_solver(
     solver: SolverConfig,
     build_dir: Path = BUILD_DIR,
     verbose: bool = False,
+    scheme: int = L_ALPHA,
+    leader_separation_m: float | None = None,
 ):
-    """An ``AcadosOcpSolver`` of the l-alpha OCP, generated and compiled on the
-    first call for this problem and configuration, loaded from ``build_dir``
-    afterwards."""
+    """An ``AcadosOcpSolver`` of the l-alpha (or l-l) OCP, generated and
+    compiled on the first call for this problem and configuration, loaded from
+    ``build_dir`` afterwards."""
+    if scheme not in (L_ALPHA, L_L):
+        raise ValueError(f"the acados OCP is written for l-alpha and l-l (scheme id {scheme})")
     at, ca = acados_modules()
     import acados
 
     version = _package_version()
-    key = _key(params, config, desired, solver, version)
+    key = _key(params, config, desired, solver, version, scheme, leader_separation_m)
+    n_p = n_params(scheme)
     name = f"hf_{key}"
     export = Path(build_dir) / name
     json_file = export.parent / f"{name}.json"
@@ -289,7 +368,7 @@ def build_solver(
 
     x = ca.SX.sym("x", NX)
     u = ca.SX.sym("u", NU)
-    p = ca.SX.sym("p", NP)
+    p = ca.SX.sym("p", n_p)
     dist = p[P_DIST : P_DIST + N_DIST]
     ref = p[P_REF : P_REF + N_REF]
     model = at.AcadosModel()
@@ -301,8 +380,8 @@ def build_solver(
     fc = casadi_fc(ca, x, u, dist, params)
     model.f_expl_expr = fc
     model.f_impl_expr = model.xdot - fc
-    e = casadi_l_alpha_error(ca, x, p, params)
-    reg = casadi_regularization(ca, x, p)
+    e = (casadi_l_l_error if scheme == L_L else casadi_l_alpha_error)(ca, x, p, params)
+    reg = casadi_regularization(ca, x, p, scheme == L_L)
     model.cost_y_expr = ca.vertcat(e, reg, u - ref[:NU])
     model.cost_y_expr_e = ca.vertcat(e, reg)
 
@@ -312,7 +391,7 @@ def build_solver(
     ocp.acados_lib_path = acados.LIB_DIR
     ocp.code_export_directory = str(export)
     ocp.dims.N = config.horizon_steps
-    w, we = weights(params, config, desired)
+    w, we = weights(params, config, desired, scheme, leader_separation_m)
     ocp.cost.cost_type = "NONLINEAR_LS"
     ocp.cost.cost_type_e = "NONLINEAR_LS"
     ocp.cost.W = w
@@ -323,7 +402,7 @@ def build_solver(
     ocp.constraints.ubu = params.limits.upper
     ocp.constraints.idxbu = np.arange(NU)
     ocp.constraints.x0 = np.zeros(NX)
-    ocp.parameter_values = np.zeros(NP)
+    ocp.parameter_values = np.zeros(n_p)
     opts = ocp.solver_options
     opts.tf = config.horizon_steps * config.horizon_dt_s
     opts.nlp_solver_type = "SQP_RTI"
@@ -348,7 +427,7 @@ def build_solver(
     opts.custom_update_header_filename = f"{name}_handover.h"
     export.parent.mkdir(parents=True, exist_ok=True)
     if fresh:
-        fmt = {"name": name, "NAME": name.upper(), "nx": NX, "np": NP, "n": config.horizon_steps}
+        fmt = {"name": name, "NAME": name.upper(), "nx": NX, "np": n_p, "n": config.horizon_steps}
         (export.parent / opts.custom_update_filename).write_text(_CUSTOM_UPDATE_C.format(**fmt))
         (export.parent / opts.custom_update_header_filename).write_text(_CUSTOM_UPDATE_H.format(**fmt))
     cwd = os.getcwd()
@@ -429,9 +508,9 @@ def _quiet(fn, verbose: bool):
 def prepare_into(x, u_prev, have_prev, dt, leaders, leader_rates, yd, obs, hp, xprev, dist, ref, geo, work, data):
     """Everything an update does before the solver, in one compiled call (as
     heliform's step kernel does it before C/GMRES): the disturbance observer,
-    the trim at the follower's heading, the leader's geometry at the nodes,
+    the trim at the follower's heading, the leaders' geometry at the nodes,
     then data = [x0, p of every node]. ``obs`` = [force gain, torque gain,
-    force limit, torque limit]."""
+    force limit, torque limit]; ``geo`` (n_leaders, N+1, GEO)."""
     if have_prev and dt > 0.0:
         observer_step(xprev, x, u_prev, dt, obs[0], obs[1], obs[2], obs[3], hp, dist, work)
     for k in range(NX):
@@ -439,10 +518,14 @@ def prepare_into(x, u_prev, have_prev, dt, leaders, leader_rates, yd, obs, hp, x
         data[k] = x[k]
     reference_into(hp, x[8], dist, ref)
     leader_geometry_into(leaders, leader_rates, 0.0, hp, geo)
+    n_p = (data.shape[0] - NX) // geo.shape[1]
     for i in range(geo.shape[1]):
-        o = NX + i * NP
+        o = NX + i * n_p
         for k in range(GEO):
             data[o + P_GEO + k] = geo[0, i, k]
+        if geo.shape[0] > 1:
+            for k in range(GEO):
+                data[o + P_GEO2 + k] = geo[1, i, k]
         for k in range(N_YD):
             data[o + P_YD + k] = yd[k]
         for k in range(N_REF):
@@ -493,6 +576,8 @@ class AcadosFollower:
         solver: SolverConfig,
         build_dir: Path = BUILD_DIR,
         interface: str = "handover",
+        scheme: int = L_ALPHA,
+        leader_separation_m: float | None = None,
     ) -> None:
         if interface not in ("handover", "api"):
             raise ValueError(f"interface must be 'handover' or 'api' (got {interface!r})")
@@ -501,12 +586,16 @@ class AcadosFollower:
         self.solver_config = solver
         self.interface = interface
         self.desired = np.asarray(desired, dtype=float)
-        self.solver = build_solver(params, config, self.desired, solver, build_dir)
+        self.scheme = scheme
+        self.solver = build_solver(
+            params, config, self.desired, solver, build_dir, scheme=scheme, leader_separation_m=leader_separation_m
+        )
+        n_p = n_params(scheme)
         self.n = config.horizon_steps
         self.hp = params.packed
-        self.data = np.zeros(NX + (self.n + 1) * NP)
-        self.P = self.data[NX:].reshape(self.n + 1, NP)
-        self.geo = np.zeros((1, self.n + 1, GEO))
+        self.data = np.zeros(NX + (self.n + 1) * n_p)
+        self.P = self.data[NX:].reshape(self.n + 1, n_p)
+        self.geo = np.zeros((2 if scheme == L_L else 1, self.n + 1, GEO))
         self.ref = np.zeros(N_REF)
         self.dist = np.zeros(N_DIST)
         self.xprev = np.zeros(NX)
@@ -565,8 +654,8 @@ class AcadosFollower:
     def update(
         self, t: float, x: np.ndarray, leaders: np.ndarray, dt: float, leader_rates: np.ndarray
     ) -> tuple[np.ndarray, AcadosStats]:
-        """The input to apply now. ``leaders``/``leader_rates``: (1, N+1, 12),
-        the leader's forecast on the horizon grid t + k dtau."""
+        """The input to apply now. ``leaders``/``leader_rates``: (n_leaders,
+        N+1, 12), the leaders' forecast on the horizon grid t + k dtau."""
         if dt != self._obs_dt:
             self._regain(dt)
         prepare_into(

@@ -19,18 +19,21 @@ casadi = pytest.importorskip("casadi")
 from benchmarks.acados import compare  # noqa: E402
 from benchmarks.acados.formation_ocp import (  # noqa: E402
     NP,
+    NP_LL,
     P_GEO,
+    P_GEO2,
     P_YD,
     AcadosFollower,
     SolverConfig,
     casadi_fc,
     casadi_l_alpha_error,
+    casadi_l_l_error,
     wrap,
 )
 from companion.config.loader import load_heli_params  # noqa: E402
 from companion.core.design import ControllerConfig, make_controller  # noqa: E402
 from companion.core.dynamics import f_c, hover_trim  # noqa: E402
-from companion.core.formation import GEO, L_ALPHA, formation_output, leader_geometry  # noqa: E402
+from companion.core.formation import GEO, L_ALPHA, L_L, formation_output, leader_geometry  # noqa: E402
 from companion.core.prediction import constant_velocity_forecast  # noqa: E402
 
 CONFIGS = [
@@ -84,6 +87,32 @@ def test_casadi_outputs_are_heliforms_l_alpha_errors(params):
         assert np.max(np.abs(np.asarray(fun(xs, pv)).ravel() - e)) <= 1e-12
 
 
+def test_casadi_outputs_are_heliforms_l_l_errors(params):
+    # Reference: formation_output (Eqs. 12-17, signed beta, yaw relative to
+    # leader 1) minus y_d, angles wrapped; 1e-12 is rounding.
+    x, p = casadi.SX.sym("x", 12), casadi.SX.sym("p", NP_LL)
+    fun = casadi.Function("e", [x, p], [casadi_l_l_error(casadi, x, p, params)])
+    rng = np.random.default_rng(9)
+    for _ in range(100):
+        xs = rng.normal(size=12)
+        xs[:3] *= 3.0
+        xs[6:8] *= 0.5
+        xs[8] = rng.uniform(-4.0, 4.0)
+        leads = rng.normal(size=(2, 12))
+        leads[:, :3] *= 3.0
+        leads[:, 6:8] *= 0.3
+        yd = np.array([3.0, 3.0, rng.uniform(-4.0, 4.0), rng.uniform(-1.0, 1.0)])
+        geo = leader_geometry(leads, params)
+        pv = np.zeros(NP_LL)
+        pv[P_GEO : P_GEO + GEO] = geo[0]
+        pv[P_GEO2 : P_GEO2 + GEO] = geo[1]
+        pv[P_YD : P_YD + 4] = yd
+        y, _ = formation_output(L_L, xs, leads, params, True)
+        e = y - yd
+        e[2], e[3] = wrap(e[2]), wrap(e[3])
+        assert np.max(np.abs(np.asarray(fun(xs, pv)).ravel() - e)) <= 1e-12
+
+
 def test_both_solvers_find_the_same_optimum(params):
     # The same OCP solved to convergence by both: heliform's Newton baseline
     # on the full horizon (|F| < 1e-10) and acados's Gauss-Newton SQP-RTI
@@ -106,6 +135,25 @@ def test_both_solvers_find_the_same_optimum(params):
     np.testing.assert_allclose(u_acados, u_newton, rtol=0.0, atol=1e-3)
     horizon = np.array([follower.solver.get(i, "u") for i in range(cfg.horizon_steps)])
     np.testing.assert_allclose(horizon, newton.U.reshape(cfg.horizon_steps, -1)[:, :4], rtol=0.0, atol=1e-3)
+
+
+def test_both_solvers_find_the_same_l_l_optimum(params):
+    # As above for l-l between two hovering leaders 3 m apart (same reference, tolerance and reason).
+    cfg = ControllerConfig()
+    trim = hover_trim(params).state
+    x0 = compare.follower_start(trim, L_L)
+    leaders = compare.leader_states(L_L, "hover", trim, 0.0)
+    nodes, rates = constant_velocity_forecast(leaders, cfg.horizon_steps, cfg.horizon_dt_s)
+    newton_cfg = replace(cfg, horizon_growth_rate=0.0, offset_free=False, newton_tol=1e-10, newton_max_iter=100)
+    sep = compare.LEADER_SEPARATION_M
+    newton = make_controller(params, newton_cfg, L_L, compare.DESIRED_LL, sep, method="newton")
+    u_newton, st = newton.update(0.0, x0, nodes, 0.01, leader_rates=rates)
+    assert st.f_norm < 1e-9
+    follower = AcadosFollower(params, cfg, compare.DESIRED_LL, CONFIGS[0], scheme=L_L, leader_separation_m=sep)
+    for _ in range(30):
+        u_acados, ast = follower.update(0.0, x0, nodes, 0.0, rates)
+        assert ast.status == 0
+    np.testing.assert_allclose(u_acados, u_newton, rtol=0.0, atol=1e-3)
 
 
 def test_short_closed_loop_comparison_converges_and_lists_every_configuration():
