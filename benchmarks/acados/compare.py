@@ -173,14 +173,15 @@ def slot_distance_l_l_m(y: np.ndarray, desired: np.ndarray, geo: np.ndarray) -> 
 
 
 class _KernelTimer:
-    """Times heliform's compiled step kernel as ``update`` calls it: the
-    module-level name is wrapped for the run and restored after."""
+    """Times heliform's compiled step kernel as ``Controller.update`` calls
+    it: the controller module's name for it is wrapped for the run and
+    restored after."""
 
     def __init__(self) -> None:
-        import companion.core.nmpc as nmpc
+        import companion.core.cgmres.controller as nmpc
 
         self._nmpc = nmpc
-        self._kernel = nmpc.step_kernel
+        self._kernel = nmpc._step
         self.last_s = 0.0
 
     def __enter__(self) -> _KernelTimer:
@@ -193,11 +194,11 @@ class _KernelTimer:
             self.last_s = clock() - t0
             return out
 
-        self._nmpc.step_kernel = timed
+        self._nmpc._step = timed
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._nmpc.step_kernel = self._kernel
+        self._nmpc._step = self._kernel
 
 
 @dataclass

@@ -42,11 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.core.cgmres.residual import reference_into
 from companion.core.design import ControllerConfig, output_weights
-from companion.core.estimator import observer_step
 from companion.core.formation import GEO, L_ALPHA, L_L, leader_geometry_into
 from companion.core.jit import njit
-from companion.core.ocp import reference_into
+from companion.core.observer import observer_step
 from companion.core.params import HeliParams
 from companion.core.state import NU, NX
 
@@ -555,7 +555,7 @@ class AcadosStats:
 
 class AcadosFollower:
     """An l-alpha follower controlled by acados, called the way a companion
-    calls ``CGMRESController.update``: the current state, the leader's
+    calls ``Controller.update``: the current state, the leader's
     forecast on the horizon grid, the control period.
 
     Around the solver it does what heliform's step kernel does around
