@@ -31,6 +31,7 @@ import numpy as np
 
 from companion.config.scenario import Scenario
 from companion.mav.codec import Codec, mav, split_frames
+from companion.mav.link import AddressError
 from companion.mav.protocol import COMPANION_COMPID, GCS_SYSID, ROLE_COMMAND, Role, role_to_command
 from companion.mav.signing import Signing, load_signing_key
 from groundstation.formation import Formation
@@ -118,39 +119,185 @@ class GroundLink:
         self.sock.close()
 
 
+NO_ANSWER = -1  # assign_roles: the companion never acknowledged (gone, or silent)
+SILENCE_S = 15.0  # a companion heard from by nothing at all for this long is given up
+LOADING_NOTE_S = 5.0  # one line for a companion still loading after this long
+PROBE_S = 1.0  # readiness probes (REQUEST_MESSAGE for a HEARTBEAT) to a companion not yet ready
+
+
+def readiness_probe(sysid: int):
+    """MAV_CMD_REQUEST_MESSAGE(HEARTBEAT): a companion answers with its
+    heartbeat, whose system_status says whether it is still loading (BOOT)."""
+    return mav.MAVLink_command_long_message(
+        sysid, COMPANION_COMPID, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
+    )
+
+
 def assign_roles(
     link: GroundLink,
     roles: dict[int, Role],
     addrs: dict[int, tuple[str, int]],
-    timeout: float = 15.0,
+    silence_s: float = SILENCE_S,
     retry_s: float = 0.5,
     stop: Callable[[], bool] = lambda: False,
+    exited: Callable[[int], bool] = lambda s: False,
+    working: Callable[[int], bool] = lambda s: False,
+    wait_ready: bool = False,
+    on_loading: Callable[[int, bool], None] | None = None,
 ) -> dict[int, tuple[int, int]]:
     """Send every role until acknowledged (or ``stop()``); returns sysid ->
-    (result, reason), result -1 for no answer."""
+    (result, reason), result ``NO_ANSWER`` for a companion given up.
+
+    No wall-clock budget: a companion is given up only when ``exited(s)``
+    says its process ended or nothing at all was heard from it for
+    ``silence_s`` (a heartbeat, a probe's answer, any frame). Before the
+    first frame, ``working(s)`` (a local process still using its CPU)
+    counts as alive too: a companion that loads its kernels before it
+    opens its loop says nothing meanwhile. With ``wait_ready`` no role is
+    sent before the companion's heartbeat says it is no longer loading
+    (system_status other than MAV_STATE_BOOT); until then it is probed once
+    a second, and after ``LOADING_NOTE_S`` ``on_loading(s, heard)`` is
+    called once. A role answered MAV_RESULT_TEMPORARILY_REJECTED (still
+    loading) is sent again."""
+    start = time.monotonic()
     pending = dict(roles)
     results: dict[int, tuple[int, int]] = {}
-    end = time.monotonic() + timeout
-    last = -math.inf
-    while pending and time.monotonic() < end and not stop():
-        if time.monotonic() - last >= retry_s:
-            last = time.monotonic()
-            for s, r in pending.items():
-                link.send(role_to_command(r, s), addrs[s])
+    heard = dict.fromkeys(roles, start)
+    contact: set[int] = set()
+    ready = {s: not wait_ready for s in roles}
+    next_send = dict.fromkeys(roles, -math.inf)
+    noted: set[int] = set()
+    while pending and not stop():
+        now = time.monotonic()
+        for s in list(pending):
+            if s not in contact and working(s):
+                heard[s] = now
+            if exited(s) or now - heard[s] > silence_s:
+                results[s] = (NO_ANSWER, 0)
+                del pending[s]
+                continue
+            if now >= next_send[s]:
+                if ready[s]:
+                    next_send[s] = now + retry_s
+                    link.send(role_to_command(pending[s], s), addrs[s])
+                else:
+                    next_send[s] = now + PROBE_S
+                    link.send(readiness_probe(s), addrs[s])
+            if not ready[s] and on_loading is not None and s not in noted and now - start > LOADING_NOTE_S:
+                noted.add(s)
+                on_loading(s, s in contact)
         for m in link.drain(0.1):
+            s = m.get_srcSystem()
             # Only the companion's answer: a router (MAVProxy) forwards the
             # command to every component of the system, and others may answer.
-            if (
-                m.get_type() == "COMMAND_ACK"
-                and m.command == ROLE_COMMAND
-                and m.get_srcSystem() in pending
-                and m.get_srcComponent() == COMPANION_COMPID
-            ):
-                results[m.get_srcSystem()] = (m.result, m.result_param2)
-                del pending[m.get_srcSystem()]
+            if s not in pending or m.get_srcComponent() != COMPANION_COMPID:
+                continue
+            heard[s] = time.monotonic()
+            contact.add(s)
+            kind = m.get_type()
+            if kind == "HEARTBEAT":
+                was = ready[s]
+                ready[s] = m.system_status != mav.MAV_STATE_BOOT
+                if ready[s] and not was:
+                    next_send[s] = -math.inf  # its role now, not at the next probe
+            elif kind == "COMMAND_ACK" and m.command == ROLE_COMMAND:
+                if m.result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
+                    next_send[s] = heard[s] + retry_s
+                    continue
+                results[s] = (m.result, m.result_param2)
+                del pending[s]
     for s in pending:
-        results[s] = (-1, 0)
+        results[s] = (NO_ANSWER, 0)
     return results
+
+
+def ports_in_use(base: int, sysids: tuple[int, ...], host: str = "127.0.0.1") -> list[str]:
+    """The vehicle and companion ports of base ``base`` that are taken, as
+    words ("14562 (vehicle 2)")."""
+    busy = []
+    for what, offset in (("vehicle", 0), ("companion", COMPANION_PORT_OFFSET)):
+        for s in sysids:
+            port = base + offset + s
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                sock.bind((host, port))
+            except OSError:
+                busy.append(f"{port} ({what} {s})")
+            finally:
+                sock.close()
+    return busy
+
+
+def check_base_port(base: int, sysids: tuple[int, ...]) -> None:
+    """AddressError naming the ports of an explicit ``--base-port`` that
+    cannot be used."""
+    top = base + COMPANION_PORT_OFFSET + max(sysids)
+    if base + min(sysids) < 1 or top > 65535:
+        raise AddressError(f"--base-port {base}: the ports {base + min(sysids)}..{top} it needs are outside 1..65535")
+    busy = ports_in_use(base, sysids)
+    if busy:
+        raise AddressError(
+            f"--base-port {base}: UDP port{'s' if len(busy) > 1 else ''} {', '.join(busy)} already in use on "
+            "127.0.0.1; choose another base port, or leave --base-port out to take a free block"
+        )
+
+
+# A cold compile of every kernel: 32 s of CPU on a 2-core x86 machine, 80 s
+# of wall time there with its cores shared; boards take minutes.
+COMPILE_ESTIMATE_S = 60
+
+
+def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None) -> float:
+    """Get every numba kernel of a flight ready once, in this process,
+    before any child starts: the controller's (the companions') and the
+    plant's (the simulator's). On a cold cache this compiles them (one
+    line says so); on a warm one it only loads them (about a second).
+    The children then find the cache filled instead of compiling the same
+    kernels side by side. Returns the seconds it took."""
+    from companion.core.jit import cache_is_warm
+    from companion.core.state import NX
+    from companion.core.warmup import warm_up
+
+    if not cache_is_warm() and say is not None:
+        say(f"compiling controller kernels (first run only, about {COMPILE_ESTIMATE_S} s)")
+    t0 = time.perf_counter()
+    period = 1.0 / scenario.control_rate_hz
+    warm_up(scenario.params, scenario.controller, period)
+    # The simulator's plant: the same kernels the SITL steps every vehicle with.
+    from sim_backend.plant import Plant, transition
+
+    x = np.zeros(NX)
+    x[2] = -10.0  # hovering 10 m up, far from the ground
+    u = np.asarray(scenario.params.hover_input, dtype=float)
+    Plant(scenario.params, x).step(u, period, np.zeros(6))
+    transition(x, u, scenario.params, period)
+    return time.perf_counter() - t0
+
+
+def cpu_ticks(pid: int) -> int | None:
+    """User + system CPU ticks of a process (Linux), None when unknown."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return int(fields[11]) + int(fields[12])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class CpuWatch:
+    """Whether a child is working: its CPU time grew since the last look."""
+
+    def __init__(self) -> None:
+        self.last: dict[int, int] = {}
+
+    def __call__(self, proc: subprocess.Popen | None) -> bool:
+        if proc is None or proc.poll() is not None:
+            return False
+        ticks = cpu_ticks(proc.pid)
+        if ticks is None:
+            return False
+        grew = ticks > self.last.get(proc.pid, -1)
+        self.last[proc.pid] = ticks
+        return grew
 
 
 def free_base_port(sysids: tuple[int, ...], preferred: int = 14560) -> int:
@@ -232,15 +379,79 @@ def fly(
     signing_key: str | None = None,
     allow_unsigned_readonly: bool = False,
     peer_route: Callable[[dict[int, tuple[str, int]]], dict[int, tuple[str, int]]] | None = None,
+    base_port: int | None = None,
+    say: Callable[[str], None] | None = None,
 ) -> dict:
     """Fly and analyse; returns the summary (also written to out_dir).
     With ``signing_key`` (a key file) every process signs and checks.
     ``peer_route``, given each companion's listening address, returns the
-    address its peers send to instead (a lossy relay: tests/test_lossy.py);
-    the ground station still talks to every companion directly."""
+    address its peers send to instead (a lossy relay: tests/system/test_lossy.py);
+    the ground station still talks to every companion directly.
+    ``base_port``: vehicle N listens on base + N, companion N on base + 140
+    + N (AddressError when one is taken); by default a free block, the
+    standard 14560 when it is free. ``say`` gets the one-line notes (the
+    compile line, companions still loading); default: standard output."""
+    say = say or (lambda text: print(f"heliform-gcs: {text}", flush=True))
     duration = float(duration if duration is not None else scenario.duration_s)
     seed = scenario.seed if seed is None else seed
-    base = free_base_port(scenario.sysids)
+    if base_port is not None:
+        check_base_port(base_port, scenario.sysids)
+    interrupted = False
+    preparing = True
+
+    def _interrupt(signum, frame):
+        nonlocal interrupted
+        interrupted = True
+        if preparing:  # nothing started yet: end here, as Ctrl-C would
+            raise KeyboardInterrupt
+
+    old_int = signal.signal(signal.SIGINT, _interrupt)
+    old_term = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        # Once, here, before any child: six companions compiling the same
+        # kernels side by side on two cores take minutes, one process a minute.
+        prepare_kernels(scenario, say)
+        preparing = False
+        if interrupted:
+            raise KeyboardInterrupt
+        return _fly(
+            scenario,
+            formation,
+            out_dir,
+            realtime,
+            duration,
+            seed,
+            progress,
+            signing_key,
+            allow_unsigned_readonly,
+            peer_route,
+            base_port if base_port is not None else free_base_port(scenario.sysids),
+            say,
+            lambda: interrupted,
+        )
+    finally:
+        signal.signal(signal.SIGINT, old_int)
+        signal.signal(signal.SIGTERM, old_term)
+
+
+END_MARGIN_S = 0.25  # the ground station's last LOCAL_POSITION_NED (10 Hz) before the simulator's end
+
+
+def _fly(
+    scenario: Scenario,
+    formation: Formation,
+    out_dir: Path,
+    realtime: bool,
+    duration: float,
+    seed: int,
+    progress: bool,
+    signing_key: str | None,
+    allow_unsigned_readonly: bool,
+    peer_route,
+    base: int,
+    say: Callable[[str], None],
+    interrupted: Callable[[], bool],
+) -> dict:
     tlog = TlogWriter(out_dir / "flight.tlog")
     signing = None
     child_signing: list[str] = []
@@ -267,8 +478,10 @@ def fly(
         "min_separation_m": formation.min_separation_m,
         "pid": os.getpid(),
         "signed": signing is not None,
+        "state": "starting",
     }
-    (out_dir / "flight.json").write_text(json.dumps(flight_info, indent=1))
+    info_path = out_dir / "flight.json"
+    info_path.write_text(json.dumps(flight_info, indent=1))
     started = time.monotonic()
 
     def spawn(name: str, args: list[str]) -> None:
@@ -276,15 +489,10 @@ def fly(
         logs.append(log)
         procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
-    interrupted = False
+    def companion(s: int) -> subprocess.Popen:
+        return procs[f"companion{s}"]
+
     events: list[dict] = []
-
-    def _interrupt(signum, frame):
-        nonlocal interrupted
-        interrupted = True
-
-    old_int = signal.signal(signal.SIGINT, _interrupt)
-    old_term = signal.signal(signal.SIGTERM, _interrupt)
     try:
         sitl = [
             py,
@@ -335,52 +543,81 @@ def fly(
             if not realtime:
                 args.append("--lockstep")
             spawn(f"companion{s}", args)
-        # Roles: every companion must acknowledge before the flight can start.
-        # Every companion loads (or, on a cold cache, compiles) its kernels before
-        # it answers: on two cores a big group needs more than a minute.
-        timeout = max(60.0, 30.0 + 3.0 * len(scenario.sysids))
-        results = assign_roles(link, formation.roles, comp_addr, timeout=timeout, stop=lambda: interrupted)
-        refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
-        if refused and not interrupted:
-            raise FlightError(
-                "roles not accepted: "
-                + ", ".join(
-                    f"{s}: {'no answer' if r[0] < 0 else f'denied (reason {r[1]})'}" for s, r in refused.items()
-                )
+        # Roles, once each companion says it is ready (its kernels loaded);
+        # bounded by liveness, not by a clock: a companion is given up when
+        # its process ends or nothing at all comes from it for SILENCE_S.
+        cpu = CpuWatch()
+
+        def loading(s: int, heard: bool) -> None:
+            say(
+                f"companion {s} is still loading its kernels"
+                if heard
+                else f"companion {s} has not answered yet (still starting; see {out_dir}/companion{s}.log)"
             )
+
+        results = assign_roles(
+            link,
+            formation.roles,
+            comp_addr,
+            stop=lambda: interrupted() or procs["sitl"].poll() is not None,
+            exited=lambda s: companion(s).poll() is not None,
+            working=lambda s: cpu(companion(s)),
+            wait_ready=True,
+            on_loading=loading,
+        )
+        code = procs["sitl"].poll()
+        if code is not None and not interrupted():
+            raise FlightError(
+                f"the simulator exited (code {code}) before the flight started{_last_line(out_dir, 'sitl')}"
+            )
+        refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
+        if refused and not interrupted():
+            raise FlightError(
+                "roles not accepted: " + ", ".join(_refusal(s, r, companion(s), out_dir) for s, r in refused.items())
+            )
+        flight_info["state"] = "flying"
+        info_path.write_text(json.dumps(flight_info, indent=1))
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
         watch.tty = bar is not None and bar.tty
-        while procs["sitl"].poll() is None and not interrupted:
+        while procs["sitl"].poll() is None and not interrupted():
             for m in link.drain(0.2):
                 kind = m.get_type()
                 if kind == "LOCAL_POSITION_NED":
                     t_sim = max(t_sim, m.time_boot_ms / 1000.0)
-                elif kind == "NAMED_VALUE_FLOAT" and m.name == "ferr_m" and m.get_srcSystem() != formation.leader:
+                    continue
+                if m.get_srcComponent() != COMPANION_COMPID:
+                    if kind == "STATUSTEXT":
+                        watch.text(m, t_sim)
+                    continue
+                watch.heard_from(m, t_sim)
+                if kind == "NAMED_VALUE_FLOAT" and m.name == "ferr_m" and m.get_srcSystem() != formation.leader:
                     errs[m.get_srcSystem()] = m.value
-                elif kind == "NAMED_VALUE_INT" and m.get_srcComponent() == COMPANION_COMPID:
+                elif kind == "NAMED_VALUE_INT":
                     watch.status(m, t_sim)
                 elif kind == "STATUSTEXT":
                     watch.text(m, t_sim)
             # A companion that dies does not end the flight: its vehicle falls
             # back to its own hover-hold, its followers hold, and a restarted
-            # one gets its role again (GroupWatch).
-            watch.check(procs, t_sim)
+            # one gets its role again (GroupWatch). At the end of the flight
+            # the companions stop on their own: no silence is judged then.
+            watch.check(procs, t_sim, over=t_sim >= duration - END_MARGIN_S)
             if bar is not None:
                 finite = [v for v in errs.values() if math.isfinite(v)]
                 bar.show(t_sim, max(finite) if finite else math.nan)
         code = procs["sitl"].poll()
-        if code not in (None, 0) and not interrupted:
+        if code not in (None, 0) and not interrupted():
             watch.event(t_sim, f"the simulator exited with code {code}; see {out_dir}/sitl.log")
         # Let the companions finish their last step and write their summaries,
         # still listening (after a simulator's death they report the lost link).
         deadline = time.monotonic() + 10
         companions = [p for name, p in procs.items() if name != "sitl"]
-        while not interrupted and time.monotonic() < deadline and any(p.poll() is None for p in companions):
+        while not interrupted() and time.monotonic() < deadline and any(p.poll() is None for p in companions):
             for m in link.drain(0.2):
                 if m.get_type() == "STATUSTEXT":
                     watch.text(m, t_sim)
+            watch.check(procs, t_sim, over=True)
         link.drain(0.1)
         if bar is not None:
             bar.show(t_sim, max([v for v in errs.values() if math.isfinite(v)], default=math.nan), final=True)
@@ -390,29 +627,76 @@ def fly(
             log.close()
         link.close()
         tlog.close()
-        signal.signal(signal.SIGINT, old_int)
-        signal.signal(signal.SIGTERM, old_term)
+        flight_info["state"] = "over"
+        with contextlib.suppress(OSError):
+            info_path.write_text(json.dumps(flight_info, indent=1))
     wall = time.monotonic() - started
     from groundstation.analysis import summarize
 
-    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted)
+    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted())
     summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
+
+
+def strict_json(data) -> str:
+    """JSON as RFC 8259 has it: a value that is not finite is null (json
+    would write NaN, which strict parsers refuse)."""
+    return json.dumps(finite_or_none(data), indent=1, allow_nan=False)
+
+
+def finite_or_none(data):
+    """``data`` with every float that is not finite replaced by None."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, np.floating):
+        return float(data) if np.isfinite(data) else None
+    if isinstance(data, np.integer):
+        return int(data)
+    if isinstance(data, dict):
+        return {k: finite_or_none(v) for k, v in data.items()}
+    if isinstance(data, list | tuple):
+        return [finite_or_none(v) for v in data]
+    return data
+
+
+def _last_line(out_dir: Path, name: str) -> str:
+    try:
+        lines = [ln.strip() for ln in (out_dir / f"{name}.log").read_text().splitlines() if ln.strip()]
+    except OSError:
+        lines = []
+    return f": {lines[-1]}" if lines else f"; see {out_dir}/{name}.log"
+
+
+def _refusal(s: int, result: tuple[int, int], proc: subprocess.Popen, out_dir: Path) -> str:
+    from companion.mav.protocol import REASONS
+
+    if result[0] != NO_ANSWER:
+        return f"{s}: denied ({REASONS.get(result[1], f'reason {result[1]}')})"
+    code = proc.poll()
+    if code is not None:
+        return f"{s}: its companion exited (code {code}){_last_line(out_dir, f'companion{s}')}"
+    return f"{s}: no answer for {SILENCE_S:g} s; see {out_dir}/companion{s}.log"
 
 
 class GroupWatch:
     """What the ground station notices of the group while it flies: a
-    companion process that exits, a companion whose status stops (one on
+    companion process that exits, a companion that falls silent (one on
     another host), one that comes back -- and a restarted companion, which
-    reports no role, gets its role from the formation again."""
+    reports no role, gets its role from the formation again.
 
-    SILENT_S = 1.0  # status comes at 5 Hz
+    Any frame of a companion counts as heard: its heartbeat comes at 1 Hz
+    of wall time whatever the clock, while its status comes at 5 Hz of
+    simulated time (nothing while a lockstep simulator holds t = 0 at its
+    start gate). A companion whose process ended with code 0 finished its
+    flight, and at the end of the flight (``over``) nobody is judged."""
+
+    SILENT_S = 2.5  # two missed heartbeats and some scheduling slack
 
     def __init__(self, roles: dict[int, Role], addrs: dict[int, tuple[str, int]], link: GroundLink, events, out_dir):
         self.roles, self.addrs, self.link, self.events, self.out_dir = roles, addrs, link, events, out_dir
-        self.heard: dict[int, float] = {}
+        self.heard: dict[int, float] = dict.fromkeys(addrs, time.monotonic())
         self.silent: set[int] = set()
         self.exited: set[str] = set()
         self.resend_at: dict[int, float] = {}
@@ -433,12 +717,16 @@ class GroupWatch:
             who = "vehicle" if m.get_srcComponent() != COMPANION_COMPID else "companion"
             self.say(f"t = {t_sim:.1f} s: {who} {m.get_srcSystem()}: {m.text}")
 
-    def status(self, m, t_sim: float) -> None:
-        s, now = m.get_srcSystem(), time.monotonic()
-        self.heard[s] = now
+    def heard_from(self, m, t_sim: float) -> None:
+        """Any frame of a companion: it is alive."""
+        s = m.get_srcSystem()
+        self.heard[s] = time.monotonic()
         if s in self.silent:
             self.silent.discard(s)
             self.event(t_sim, f"companion {s} is back", s)
+
+    def status(self, m, t_sim: float) -> None:
+        s, now = m.get_srcSystem(), time.monotonic()
         if m.name != "role" or s not in self.roles:
             return
         if m.value >= 0:
@@ -453,20 +741,28 @@ class GroupWatch:
             role = dataclasses.replace(self.roles[s], transition_s=max(self.roles[s].transition_s, REJOIN_S))
             self.link.send(role_to_command(role, s), self.addrs[s])
 
-    def check(self, procs: dict[str, subprocess.Popen], t_sim: float) -> None:
+    def check(self, procs: dict[str, subprocess.Popen], t_sim: float, over: bool = False) -> None:
         now = time.monotonic()
+        finished = set()
         for name, p in procs.items():
             code = p.poll()
-            if name != "sitl" and code not in (None, 0) and name not in self.exited:
+            if name == "sitl" or code is None:
+                continue
+            sysid = int(name.removeprefix("companion")) if name.startswith("companion") else None
+            if code == 0:
+                finished.add(sysid)
+            elif name not in self.exited:
                 self.exited.add(name)
                 how = f"signal {-code}" if code < 0 else f"code {code}"
                 self.event(
                     t_sim,
                     f"{name} exited ({how}); its vehicle falls back to hover-hold; see {self.out_dir}/{name}.log",
-                    int(name.removeprefix("companion")) if name.startswith("companion") else None,
+                    sysid,
                 )
+        if over:
+            return
         for s, heard in self.heard.items():
-            if now - heard > self.SILENT_S and s not in self.silent:
+            if now - heard > self.SILENT_S and s not in self.silent and s not in finished:
                 self.silent.add(s)
                 self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s)
 
@@ -502,4 +798,14 @@ def role_table(roles: dict[int, Role]) -> dict[str, dict]:
     return out
 
 
-__all__ = ["FlightError", "GroundLink", "TlogWriter", "assign_roles", "fly", "np", "role_table", "run_folder"]
+__all__ = [
+    "FlightError",
+    "GroundLink",
+    "TlogWriter",
+    "assign_roles",
+    "fly",
+    "prepare_kernels",
+    "role_table",
+    "run_folder",
+    "strict_json",
+]
