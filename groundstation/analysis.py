@@ -16,33 +16,46 @@ from pathlib import Path
 import numpy as np
 
 from companion.config.statelog import read_state_log
-from companion.mav.codec import Codec
 
 
-def read_tlog(path: Path):
-    """(unix time [s], message) of every decodable frame of a tlog."""
-    data = Path(path).read_bytes()
-    codec = Codec(255, 190)
-    pos = 0
+class TlogError(ValueError):
+    """A file that is not a MAVLink telemetry log (with flight data)."""
+
+
+def read_tlog(path: str | Path) -> list:
+    """(unix time [s], message) of every decodable frame of a tlog, read with
+    pymavlink's own tlog reader: it resynchronises after a damaged record
+    instead of stopping there. TlogError for a file that does not even
+    start like a tlog (an 8-byte time stamp, then a MAVLink frame)."""
+    from pymavlink import mavutil
+
+    path = Path(path)
+    with path.open("rb") as f:
+        head = f.read(9)
+    if len(head) == 0:
+        return []
+    if len(head) < 9 or head[8] not in (0xFD, 0xFE):
+        raise TlogError(f"{path}: not a MAVLink telemetry log (tlog): no MAVLink frame where its first one belongs")
+    # mavlogfile, not mavlink_connection: that one would run a file whose path has /bin/ in it.
+    log = mavutil.mavlogfile(str(path))
     out = []
-    n = len(data)
-    while pos + 8 < n:
-        stamp = int.from_bytes(data[pos : pos + 8], "big") * 1e-6
-        pos += 8
-        magic = data[pos]
-        if magic == 0xFD and pos + 3 <= n:
-            length = data[pos + 1] + 12 + (13 if data[pos + 2] & 1 else 0)
-        elif magic == 0xFE and pos + 2 <= n:
-            length = data[pos + 1] + 8
-        else:
-            break
-        frame = data[pos : pos + length]
-        pos += length
-        if len(frame) < length:
-            break
-        for m in codec.decode(frame):
-            out.append((stamp, m))
+    try:
+        while (m := log.recv_match()) is not None:
+            if m.get_type() != "BAD_DATA":
+                out.append((m._timestamp, m))
+    finally:
+        log.close()
     return out
+
+
+def flight_messages(path: str | Path) -> list:
+    """``read_tlog``, refusing a log without flight data (no vehicle's
+    LOCAL_POSITION_NED): there would be nothing to plot."""
+    messages = read_tlog(path)
+    if not any(m.get_type() == "LOCAL_POSITION_NED" and m.get_srcComponent() == 1 for _, m in messages):
+        what = f"{len(messages)} MAVLink messages" if messages else "no MAVLink message"
+        raise TlogError(f"{path}: no flight data to plot ({what}, no vehicle position)")
+    return messages
 
 
 def status_series(messages, name: str) -> dict[int, np.ndarray]:

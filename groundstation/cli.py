@@ -17,7 +17,6 @@ Section V, in lockstep, and leaves its logs in a new folder under runs/.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -39,6 +38,12 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fly.add_argument(
+        "--base-port",
+        type=int,
+        metavar="N",
+        help="vehicle K listens on N+K, companion K on N+140+K (default: 14560, or a free block when that is taken)",
+    )
     add_signing_arguments(fly)
 
     def flight_args(p):
@@ -149,6 +154,11 @@ def _main(argv: list[str] | None = None) -> int:
 
         signing = signing_from_args(args)
         ref = find_flight(args.flight, args.companion, args.vehicle)
+        if ref.info.get("signed") and signing is None:
+            raise ConfigError(
+                f"{ref.path}: the flight is signed (MAVLink 2 signing): pass --signing-key KEYFILE with its key; "
+                "unsigned, its helicopters ignore this ground station"
+            )
         ref.signing = signing
         if args.command == "status":
             return _status(ref, args)
@@ -158,6 +168,10 @@ def _main(argv: list[str] | None = None) -> int:
             return _reconfigure(ref, args)
     except (ConfigError, AddressError, RoleError, ValueError) as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a folder or file that cannot be read or written
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"heliform-gcs: {where}{exc.strerror or exc}", file=sys.stderr)
         return 2
     parser.print_help()
     return 2
@@ -202,6 +216,7 @@ def _fly(args) -> int:
             progress=not args.no_progress,
             signing_key=args.signing_key,
             allow_unsigned_readonly=args.allow_unsigned_readonly,
+            base_port=args.base_port,
         )
     except FlightError as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)
@@ -219,19 +234,30 @@ def _fly(args) -> int:
 def _plot(tlog: str, out: str | None, quiet: bool = False) -> int:
     from pathlib import Path
 
+    from groundstation.analysis import TlogError
+
     if not Path(tlog).exists():
         print(f"heliform-gcs: {tlog}: no such file", file=sys.stderr)
         return 2
+    if Path(tlog).is_dir():
+        print(f"heliform-gcs: {tlog}: a folder, not a tlog (the flight's log is FOLDER/flight.tlog)", file=sys.stderr)
+        return 2
     try:
         from groundstation.plots import render
-    except ImportError:
-        print("heliform-gcs: plots need matplotlib: pip install 'heliform[plot]'", file=sys.stderr)
-        return 0
-    try:
+
         paths = render(tlog, out)
     except ImportError:
         print("heliform-gcs: plots need matplotlib: pip install 'heliform[plot]'", file=sys.stderr)
         return 0
+    except TlogError as exc:
+        if quiet:  # after a flight: its summary stands without the figures
+            print(f"plots: none ({exc})")
+            return 0
+        print(f"heliform-gcs: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"heliform-gcs: cannot write the figures: {exc.filename or out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     if not quiet:
         print("heliform-gcs: wrote " + ", ".join(map(str, paths)))
     else:
@@ -240,12 +266,13 @@ def _plot(tlog: str, out: str | None, quiet: bool = False) -> int:
 
 
 def _status(ref, args) -> int:
+    from groundstation.flight import strict_json
     from groundstation.live import format_status, poll_status
 
     while True:
         rows = poll_status(ref)
         if args.json:
-            print(json.dumps({str(k): v for k, v in rows.items()}, indent=1))
+            print(strict_json({str(k): v for k, v in rows.items()}), flush=True)
         else:
             if args.watch:
                 print("\033[2J\033[H", end="")

@@ -79,7 +79,15 @@ class GroundLink:
         try:
             self.sock.bind((self.bind_host, self.port))
         except OSError:
-            self.sock.bind((self.bind_host, 0))
+            # The standard port is taken (a MAVProxy, another flight): any port
+            # does, the children are told which.
+            try:
+                self.sock.bind((self.bind_host, 0))
+            except OSError as exc:
+                self.sock.close()
+                raise AddressError(
+                    f"cannot open the ground station's UDP socket on {self.bind_host}: {exc.strerror or exc}"
+                ) from None
         self.sock.setblocking(False)
         self.port = self.sock.getsockname()[1]
         self.codec = Codec(GCS_SYSID, GCS_COMPID, self.signing)
@@ -200,6 +208,12 @@ def assign_roles(
                 ready[s] = m.system_status != mav.MAV_STATE_BOOT
                 if ready[s] and not was:
                     next_send[s] = -math.inf  # its role now, not at the next probe
+            elif kind == "COMMAND_ACK" and m.command == mav.MAV_CMD_REQUEST_MESSAGE:
+                # A companion without readiness probes refuses the probe: it
+                # answers commands, so its loop runs and its kernels are loaded.
+                if m.result not in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_TEMPORARILY_REJECTED) and not ready[s]:
+                    ready[s] = True
+                    next_send[s] = -math.inf
             elif kind == "COMMAND_ACK" and m.command == ROLE_COMMAND:
                 if m.result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
                     next_send[s] = heard[s] + retry_s
@@ -476,9 +490,9 @@ def _fly(
         "vehicles": {str(s): f"127.0.0.1:{base + s}" for s in scenario.sysids},
         "companions": {str(s): f"{a[0]}:{a[1]}" for s, a in comp_addr.items()},
         "min_separation_m": formation.min_separation_m,
-        "pid": os.getpid(),
         "signed": signing is not None,
-        "state": "starting",
+        "state": "starting",  # then "flying", then "over" ('heliform-gcs status' tells a stale run folder)
+        "pids": {"gcs": os.getpid()},  # the flight is over when none of them is alive
     }
     info_path = out_dir / "flight.json"
     info_path.write_text(json.dumps(flight_info, indent=1))
@@ -488,6 +502,7 @@ def _fly(
         log = (out_dir / f"{name}.log").open("w")
         logs.append(log)
         procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        flight_info["pids"][name] = procs[name].pid
 
     def companion(s: int) -> subprocess.Popen:
         return procs[f"companion{s}"]
@@ -543,6 +558,7 @@ def _fly(
             if not realtime:
                 args.append("--lockstep")
             spawn(f"companion{s}", args)
+        info_path.write_text(json.dumps(flight_info, indent=1))
         # Roles, once each companion says it is ready (its kernels loaded);
         # bounded by liveness, not by a clock: a companion is given up when
         # its process ends or nothing at all comes from it for SILENCE_S.

@@ -12,6 +12,7 @@ from __future__ import annotations
 import ipaddress
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,13 +51,57 @@ def find_flight(flight: str | None, companions: list[str], vehicles: list[str]) 
         )
     try:
         info = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as exc:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ConfigError(f"{path}: not a flight file: {exc}") from None
+    if not isinstance(info, dict) or not isinstance(info.get("companions"), dict):
+        raise ConfigError(f"{path}: not a flight file: no 'companions' addresses")
+    over = flight_over(path, info)
+    if over:
+        raise ConfigError(
+            f"{path}: no running flight: the flight recorded there is over ({over}); start one with "
+            "'heliform-gcs fly', or pass --flight DIR or --companion N=HOST:PORT"
+        )
 
-    def conv(d: dict) -> dict[int, tuple[str, int]]:
-        return {int(k): parse_address(v).sockaddr for k, v in d.items()}
+    def conv(d) -> dict[int, tuple[str, int]]:
+        if not isinstance(d, dict):
+            raise ConfigError(f"{path}: not a flight file: addresses must be a mapping")
+        out = {}
+        for k, v in d.items():
+            if not str(k).isdigit() or not isinstance(v, str):
+                raise ConfigError(f"{path}: not a flight file: {k!r}: {v!r} is not SYSID: HOST:PORT")
+            out[int(k)] = parse_address(v).sockaddr
+        return out
 
     return FlightRef(conv(info["companions"]), conv(info.get("vehicles", {})), info, path)
+
+
+def _alive(pid) -> bool:
+    try:
+        os.kill(int(pid), 0)
+    except (ProcessLookupError, ValueError, TypeError, OverflowError):
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    # A zombie has exited: it only waits for its parent to reap it.
+    try:
+        return Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
+
+
+def flight_over(path: Path, info: dict) -> str:
+    """Why the flight recorded in ``path`` (a flight.json) is over, or ""
+    while it may still be flying: its ground station wrote "over" at its
+    end, or the summary exists, or none of its processes is alive (a
+    ground station that was killed leaves the others flying)."""
+    if info.get("state") == "over":
+        return "its ground station ended it"
+    if (path.parent / "summary.json").exists():
+        return f"its summary is written: {path.parent / 'summary.json'}"
+    pids = info.get("pids")
+    if isinstance(pids, dict) and pids and not any(_alive(p) for p in pids.values()):
+        return "none of its processes is running"
+    return ""
 
 
 def _pairs(items: list[str], flag: str) -> dict[int, tuple[str, int]]:
@@ -138,14 +183,16 @@ def format_status(rows: dict[int, dict]) -> str:
     return "\n".join(lines)
 
 
-def send_roles(ref: FlightRef, roles: dict[int, Role], timeout: float = 5.0) -> dict[int, str]:
-    """Each role until acknowledged; sysid -> 'accepted' or the reason."""
+def send_roles(ref: FlightRef, roles: dict[int, Role], silence_s: float = 5.0) -> dict[int, str]:
+    """Each role until acknowledged; sysid -> 'accepted' or the reason. A
+    companion is given up after ``silence_s`` without a word from it (one
+    still loading its kernels keeps answering, and gets its role once loaded)."""
     missing = [s for s in roles if s not in ref.companions]
     if missing:
         raise AddressError(f"no companion address for helicopter(s) {missing}")
     link = _ground_link(ref)
     try:
-        res = assign_roles(link, roles, ref.companions, timeout=timeout)
+        res = assign_roles(link, roles, ref.companions, silence_s=silence_s)
     finally:
         link.close()
     out = {}

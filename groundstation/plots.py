@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from companion.core.formation import L_ALPHA, L_L, TRACK
-from groundstation.analysis import read_tlog
+from groundstation.analysis import flight_messages
 
 LABELS = {
     TRACK: ("x_f [m]", "y_f [m]", "z_f [m]", "yaw [deg]"),
@@ -30,14 +30,17 @@ ANGLES = {TRACK: (3,), L_ALPHA: (1, 3), L_L: (2, 3)}
 
 
 def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Write both figures into ``out_dir`` (created if missing; default: the
+    tlog's folder). TlogError for a file that is not a tlog with flight data."""
+    tlog = Path(tlog)
+    messages = flight_messages(tlog)
+    out_dir = Path(out_dir) if out_dir is not None else tlog.parent
+    out_dir.mkdir(parents=True, exist_ok=True)
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tlog = Path(tlog)
-    out_dir = Path(out_dir) if out_dir is not None else tlog.parent
-    messages = read_tlog(tlog)
     paths: dict[int, list] = {}
     for _, m in messages:
         if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcComponent() == 1:
