@@ -277,15 +277,43 @@ def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None
     t0 = time.perf_counter()
     period = 1.0 / scenario.control_rate_hz
     warm_up(scenario.params, scenario.controller, period)
-    # The simulator's plant: the same kernels the SITL steps every vehicle with.
-    from sim_backend.plant import Plant, transition
-
     x = np.zeros(NX)
     x[2] = -10.0  # hovering 10 m up, far from the ground
+    _companion_kernels(scenario, x, period)
+    # The simulator's plant and hover-hold: the kernels the SITL steps every vehicle with.
+    from sim_backend.hoverhold import HoverHold
+    from sim_backend.plant import Plant, transition
+
     u = np.asarray(scenario.params.hover_input, dtype=float)
-    Plant(scenario.params, x).step(u, period, np.zeros(6))
+    Plant(scenario.params, x.copy()).step(u, period, np.zeros(6))
     transition(x, u, scenario.params, period)
+    HoverHold(scenario.params).command(x, x[[0, 1, 2, 8]].copy(), period)
     return time.perf_counter() - t0
+
+
+def _companion_kernels(scenario: Scenario, x: np.ndarray, period: float) -> None:
+    """The kernels a companion calls from Python around the controller's
+    update (its formation error and measure, its leaders' forecast, its
+    target): ``warm_up`` compiles them only inlined into the update, and
+    each is cached on its own; left cold, every companion compiled them at
+    its first step, all at once, seconds in which none of them answered."""
+    from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
+    from companion.core.prediction import constant_velocity_forecast
+    from companion.core.target import FormationTarget
+
+    n_steps = scenario.controller.horizon_steps
+    for scheme, desired, n_leaders in (
+        (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
+        (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
+        (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
+    ):
+        leaders = np.repeat(x[None, :], n_leaders, axis=0)
+        leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
+        nodes, _ = constant_velocity_forecast(leaders, n_steps, period, np.zeros(n_leaders))
+        target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
+        if scheme != TRACK:
+            y, _ = formation_output(scheme, x, nodes[:, 0], scenario.params, scenario.controller.yaw_relative)
+            error_into(scheme, y, target.at(0.5), np.empty(4))
 
 
 def cpu_ticks(pid: int) -> int | None:
