@@ -1,6 +1,6 @@
 """``heliform-gcs``: the ground station's command line.
 
-    heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N]
+    heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N] [--base-port N]
     heliform-gcs status [--json] [--watch]
     heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
     heliform-gcs reconfigure FORMATION.yaml [--transition S]

@@ -158,7 +158,8 @@ def assign_roles(
 
     No wall-clock budget: a companion is given up only when ``exited(s)``
     says its process ended or nothing at all was heard from it for
-    ``silence_s`` (a heartbeat, a probe's answer, any frame). Before the
+    ``silence_s`` (a heartbeat, a probe's answer, any frame), or, once
+    ready, has answered no role command for as long. Before the
     first frame, ``working(s)`` (a local process still using its CPU)
     counts as alive too: a companion that loads its kernels before it
     opens its loop says nothing meanwhile. With ``wait_ready`` no role is
@@ -174,13 +175,16 @@ def assign_roles(
     contact: set[int] = set()
     ready = {s: not wait_ready for s in roles}
     next_send = dict.fromkeys(roles, -math.inf)
+    answered: dict[int, float] = {}  # since when a ready companion has not answered a role command
     noted: set[int] = set()
     while pending and not stop():
         now = time.monotonic()
         for s in list(pending):
             if s not in contact and working(s):
                 heard[s] = now
-            if exited(s) or now - heard[s] > silence_s:
+            # Heard, but its roles unanswered (a companion that ignores them): as silent.
+            deaf = ready[s] and now - answered.setdefault(s, now) > silence_s
+            if exited(s) or now - heard[s] > silence_s or deaf:
                 results[s] = (NO_ANSWER, 0)
                 del pending[s]
                 continue
@@ -208,13 +212,16 @@ def assign_roles(
                 ready[s] = m.system_status != mav.MAV_STATE_BOOT
                 if ready[s] and not was:
                     next_send[s] = -math.inf  # its role now, not at the next probe
+                    answered[s] = heard[s]
             elif kind == "COMMAND_ACK" and m.command == mav.MAV_CMD_REQUEST_MESSAGE:
                 # A companion without readiness probes refuses the probe: it
                 # answers commands, so its loop runs and its kernels are loaded.
                 if m.result not in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_TEMPORARILY_REJECTED) and not ready[s]:
                     ready[s] = True
                     next_send[s] = -math.inf
+                    answered[s] = heard[s]
             elif kind == "COMMAND_ACK" and m.command == ROLE_COMMAND:
+                answered[s] = heard[s]
                 if m.result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
                     next_send[s] = heard[s] + retry_s
                     continue
@@ -523,7 +530,7 @@ def _fly(
         "pids": {"gcs": os.getpid()},  # the flight is over when none of them is alive
     }
     info_path = out_dir / "flight.json"
-    info_path.write_text(json.dumps(flight_info, indent=1))
+    info_path.write_text(strict_json(flight_info))
     started = time.monotonic()
 
     def spawn(name: str, args: list[str]) -> None:
@@ -586,7 +593,7 @@ def _fly(
             if not realtime:
                 args.append("--lockstep")
             spawn(f"companion{s}", args)
-        info_path.write_text(json.dumps(flight_info, indent=1))
+        info_path.write_text(strict_json(flight_info))
         # Roles, once each companion says it is ready (its kernels loaded);
         # bounded by liveness, not by a clock: a companion is given up when
         # its process ends or nothing at all comes from it for SILENCE_S.
@@ -620,7 +627,7 @@ def _fly(
                 "roles not accepted: " + ", ".join(_refusal(s, r, companion(s), out_dir) for s, r in refused.items())
             )
         flight_info["state"] = "flying"
-        info_path.write_text(json.dumps(flight_info, indent=1))
+        info_path.write_text(strict_json(flight_info))
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
@@ -673,7 +680,7 @@ def _fly(
         tlog.close()
         flight_info["state"] = "over"
         with contextlib.suppress(OSError):
-            info_path.write_text(json.dumps(flight_info, indent=1))
+            info_path.write_text(strict_json(flight_info))
     wall = time.monotonic() - started
     from groundstation.analysis import summarize
 

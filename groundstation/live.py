@@ -22,7 +22,7 @@ from companion.mav.codec import mav
 from companion.mav.link import AddressError, parse_address
 from companion.mav.protocol import REASONS, STATE_NAMES, Role
 from companion.mav.signing import Signing
-from groundstation.flight import GroundLink, assign_roles
+from groundstation.flight import GroundLink, assign_roles, strict_json
 from groundstation.formation import Formation, load_formation, plan_transition
 
 MODES = {0: "STANDBY", 1: "HOVER_HOLD", 2: "OFFBOARD", 3: "LAND"}
@@ -227,5 +227,5 @@ def reconfigure(
     if ref.path is not None and all(v == "accepted" for v in results.values()):
         info = dict(ref.info)
         info["formation"] = str(Path(formation_path).resolve())
-        ref.path.write_text(json.dumps(info, indent=1))
+        ref.path.write_text(strict_json(info))
     return new, results, closest

@@ -24,8 +24,11 @@ class ScriptedCompanion:
     ``legacy``: no readiness probes (today's companions): an active
     heartbeat once, UNSUPPORTED for a probe, roles acknowledged at once."""
 
-    def __init__(self, sysid: int, boot_probes: int = 0, reject_roles: int = 0, legacy: bool = False) -> None:
+    def __init__(
+        self, sysid: int, boot_probes: int = 0, reject_roles: int = 0, legacy: bool = False, deaf: bool = False
+    ) -> None:
         self.sysid, self.boot_probes, self.reject_roles, self.legacy = sysid, boot_probes, reject_roles, legacy
+        self.deaf = deaf  # answers probes, never a role
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
@@ -63,6 +66,8 @@ class ScriptedCompanion:
                         reply.append(self._heartbeat(mav.MAV_STATE_BOOT if booting else mav.MAV_STATE_STANDBY))
                 elif m.command == ROLE_COMMAND:
                     self.roles += 1
+                    if self.deaf:
+                        continue
                     if self.probes <= self.boot_probes:
                         self.roles_before_ready += 1
                     result = mav.MAV_RESULT_ACCEPTED
@@ -134,6 +139,18 @@ def test_a_companion_is_given_up_on_silence_or_exit(link):
             quiet.recv(65535)
     finally:
         quiet.close()
+
+
+def test_a_companion_that_answers_no_role_is_given_up(link):
+    """Ready and heard, but no role command answered: given up after the
+    same bound as silence, not retried for ever."""
+    c = ScriptedCompanion(7, deaf=True)
+    try:
+        res = assign_roles(link, {7: ROLE}, {7: c.addr}, silence_s=0.5, wait_ready=True)
+    finally:
+        c.close()
+    assert res == {7: (NO_ANSWER, 0)}
+    assert c.roles >= 1
 
 
 def test_a_working_process_counts_as_alive_before_its_first_word(link):
