@@ -295,18 +295,24 @@ def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None
     Plant(scenario.params, x.copy()).step(u, period, np.zeros(6))
     transition(x, u, scenario.params, period)
     HoverHold(scenario.params).command(x, x[[0, 1, 2, 8]].copy(), period)
+    for v in scenario.vehicles:  # where each vehicle starts (hover trim, still air)
+        v.initial_state(scenario.params)
     return time.perf_counter() - t0
 
 
 def _companion_kernels(scenario: Scenario, x: np.ndarray, period: float) -> None:
     """The kernels a companion calls from Python around the controller's
     update (its formation error and measure, its leaders' forecast, its
-    target): ``warm_up`` compiles them only inlined into the update, and
+    target, the ODOMETRY it shares): ``warm_up`` compiles them only inlined into the update, and
     each is cached on its own; left cold, every companion compiled them at
     its first step, all at once, seconds in which none of them answered."""
     from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
     from companion.core.prediction import constant_velocity_forecast
     from companion.core.target import FormationTarget
+    from companion.mav.protocol import odometry_to_state, state_to_odometry
+
+    # The state every companion shares and the SITL streams (ODOMETRY, body twist).
+    odometry_to_state(state_to_odometry(x, 0))
 
     n_steps = scenario.controller.horizon_steps
     for scheme, desired, n_leaders in (
