@@ -1,4 +1,4 @@
-"""The ground station end to end: the paper's flight, live commands (issue 5)."""
+"""The ground station end to end: the paper's flight, live commands."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink import mavutil
+from support.flight import free_block
 
 from groundstation.analysis import read_tlog, status_series
 
@@ -19,9 +20,14 @@ GCS = [sys.executable, "-m", "groundstation.cli"]
 KEYS_PER_HELI = {"role", "formation_error", "controller_update_us", "loop_latency_us", "deadline_misses"}
 
 
+def strict_loads(text: str):
+    """json.loads that refuses NaN and Infinity (RFC 8259, as strict parsers do)."""
+    return json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+
+
 def _fly(out: Path, *extra: str, timeout: float = 900) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [*GCS, "fly", "--out", str(out), "--no-progress", *extra],
+        [*GCS, "fly", "--out", str(out), "--no-progress", "--base-port", str(free_block()), *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -30,8 +36,11 @@ def _fly(out: Path, *extra: str, timeout: float = 900) -> subprocess.CompletedPr
 
 
 def _check_flight(out: Path, duration: float) -> dict:
-    summary = json.loads((out / "summary.json").read_text())
-    # Every key the issue lists.
+    summary = strict_loads((out / "summary.json").read_text())
+    strict_loads((out / "flight.json").read_text())
+    # A clean flight: nobody lost, silent or restarted, at its start or its end.
+    assert summary["events"] == [], summary["events"]
+    # Every key a summary promises.
     assert {"scenario", "seed", "sim_to_wall", "min_distance", "helicopters"} <= set(summary)
     assert summary["simulated_s"] == pytest.approx(duration, abs=0.02)
     for h in summary["helicopters"].values():
@@ -105,7 +114,7 @@ def _status(out: Path) -> dict | None:
     st = subprocess.run(
         [*GCS, "status", "--json", "--flight", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
-    return json.loads(st.stdout) if st.returncode == 0 else None
+    return strict_loads(st.stdout) if st.returncode == 0 else None
 
 
 def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
@@ -115,7 +124,18 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
     out = tmp_path / "run"
     scenario = _scenario_straight_calm(tmp_path)
     fly = subprocess.Popen(
-        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", "--duration", "45"],
+        [
+            *GCS,
+            "fly",
+            str(scenario),
+            "--out",
+            str(out),
+            "--no-progress",
+            "--duration",
+            "45",
+            "--base-port",
+            str(free_block()),
+        ],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
@@ -160,8 +180,9 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
         if fly.poll() is None:
             fly.terminate()
             fly.wait(timeout=30)
-    summary = json.loads((out / "summary.json").read_text())
+    summary = strict_loads((out / "summary.json").read_text())
     assert summary["simulated_s"] == pytest.approx(45.0, abs=0.02)
+    assert summary["events"] == [], summary["events"]
     assert summary["min_distance"]["distance_m"] >= 2.0
     # The change completed: every companion's desired values are the line's.
     import math
