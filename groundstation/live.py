@@ -77,14 +77,17 @@ def find_flight(flight: str | None, companions: list[str], vehicles: list[str]) 
 
 def _alive(pid) -> bool:
     try:
-        os.kill(int(pid), 0)
+        pid = int(pid)
+        if pid <= 0:  # 0 and below name process groups, not a process
+            return False
+        os.kill(pid, 0)
     except (ProcessLookupError, ValueError, TypeError, OverflowError):
         return False
     except PermissionError:  # someone else's process: alive
         return True
     # A zombie has exited: it only waits for its parent to reap it.
     try:
-        return Path(f"/proc/{int(pid)}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
     except (OSError, IndexError):
         return True
 
@@ -98,7 +101,7 @@ def flight_over(path: Path, info: dict) -> str:
         return "its ground station ended it"
     if (path.parent / "summary.json").exists():
         return f"its summary is written: {path.parent / 'summary.json'}"
-    pids = info.get("pids")
+    pids = info.get("pids", {"gcs": info["pid"]} if "pid" in info else None)  # "pid": an older fly's
     if isinstance(pids, dict) and pids and not any(_alive(p) for p in pids.values()):
         return "none of its processes is running"
     return ""
