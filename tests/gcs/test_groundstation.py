@@ -183,6 +183,8 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
     summary = strict_loads((out / "summary.json").read_text())
     assert summary["simulated_s"] == pytest.approx(45.0, abs=0.02)
     assert summary["events"] == [], summary["events"]
+    # reconfigure rewrote the flight file with the new formation: still strict JSON.
+    assert strict_loads((out / "flight.json").read_text())["formation"].endswith("line6.yaml")
     assert summary["min_distance"]["distance_m"] >= 2.0
     # The change completed: every companion's desired values are the line's.
     import math
