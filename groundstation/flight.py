@@ -632,8 +632,7 @@ def _fly(
             raise FlightError(
                 "roles not accepted: " + ", ".join(_refusal(s, r, companion(s), out_dir) for s, r in refused.items())
             )
-        flight_info["state"] = "flying"
-        info_path.write_text(strict_json(flight_info))
+        _mark(info_path, flight_info, "flying")
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
@@ -684,9 +683,7 @@ def _fly(
             log.close()
         link.close()
         tlog.close()
-        flight_info["state"] = "over"
-        with contextlib.suppress(OSError):
-            info_path.write_text(strict_json(flight_info))
+        _mark(info_path, flight_info, "over")
     wall = time.monotonic() - started
     from groundstation.analysis import summarize
 
@@ -695,6 +692,19 @@ def _fly(
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
+
+
+def _mark(path: Path, info: dict, state: str) -> None:
+    """The flight's state in its flight file, keeping what others wrote
+    there meanwhile ('heliform-gcs reconfigure' records the new formation)."""
+    try:
+        current = json.loads(path.read_text())
+    except (OSError, ValueError):
+        current = None
+    current = current if isinstance(current, dict) else dict(info)
+    current["state"] = info["state"] = state
+    with contextlib.suppress(OSError):
+        path.write_text(strict_json(current))
 
 
 def strict_json(data) -> str:
