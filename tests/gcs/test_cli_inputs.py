@@ -304,3 +304,18 @@ def test_status_json_is_strict_json():
     rows = strict_loads(res.stdout)
     values = rows["3"]["companion"]
     assert values["ferr_m"] is None and values["solve_us"] is None and values["cstate"] == 0
+
+
+def test_a_signed_flights_tlog_is_read_without_its_key(tmp_path):
+    """A signed flight's log holds signed frames; reading it needs no key
+    (the signature protects the link, not the file)."""
+    from companion.mav.signing import Signing
+
+    tlog = tmp_path / "signed.tlog"
+    codec = Codec(1, 1, Signing(bytes(range(32))))
+    log = TlogWriter(tlog)
+    for k in range(20):
+        log.write(codec.encode(mav.MAVLink_local_position_ned_message(k * 100, float(k), 0.0, -10.0, 0.0, 0.0, 0.0)))
+    log.close()
+    messages = read_tlog(tlog)
+    assert [m.x for _, m in messages] == [float(k) for k in range(20)]
