@@ -469,6 +469,8 @@ def fly(
         preparing = False
         if interrupted:
             raise KeyboardInterrupt
+        if base_port is not None:  # again: a first compile takes a minute, others may have come
+            check_base_port(base_port, scenario.sysids)
         return _fly(
             scenario,
             formation,
