@@ -164,9 +164,10 @@ def assign_roles(
     counts as alive too: a companion that loads its kernels before it
     opens its loop says nothing meanwhile. With ``wait_ready`` no role is
     sent before the companion's heartbeat says it is no longer loading
-    (system_status other than MAV_STATE_BOOT); until then it is probed once
-    a second, and after ``LOADING_NOTE_S`` ``on_loading(s, heard)`` is
-    called once. A role answered MAV_RESULT_TEMPORARILY_REJECTED (still
+    (system_status other than MAV_STATE_BOOT), and none before every
+    companion still waited for is ready; until then each is probed once a
+    second, and after ``LOADING_NOTE_S`` ``on_loading(s, heard)`` is called
+    once. A role answered MAV_RESULT_TEMPORARILY_REJECTED (still
     loading) is sent again."""
     start = time.monotonic()
     pending = dict(roles)
@@ -175,24 +176,29 @@ def assign_roles(
     contact: set[int] = set()
     ready = {s: not wait_ready for s in roles}
     next_send = dict.fromkeys(roles, -math.inf)
-    answered: dict[int, float] = {}  # since when a ready companion has not answered a role command
+    answered: dict[int, float] = {}  # since when a companion sent a role has not answered one
     noted: set[int] = set()
     while pending and not stop():
         now = time.monotonic()
+        # All roles together once every companion is ready, leaders first (the
+        # order of ``roles``): a follower whose role came long before its
+        # leader's would take its first steps without the leader's state.
+        all_ready = all(ready[s] for s in pending)
         for s in list(pending):
             if s not in contact and working(s):
                 heard[s] = now
             # Heard, but its roles unanswered (a companion that ignores them): as silent.
-            deaf = ready[s] and now - answered.setdefault(s, now) > silence_s
+            deaf = s in answered and now - answered[s] > silence_s
             if exited(s) or now - heard[s] > silence_s or deaf:
                 results[s] = (NO_ANSWER, 0)
                 del pending[s]
                 continue
             if now >= next_send[s]:
-                if ready[s]:
+                if ready[s] and all_ready:
                     next_send[s] = now + retry_s
+                    answered.setdefault(s, now)
                     link.send(role_to_command(pending[s], s), addrs[s])
-                else:
+                elif not ready[s]:
                     next_send[s] = now + PROBE_S
                     link.send(readiness_probe(s), addrs[s])
             if not ready[s] and on_loading is not None and s not in noted and now - start > LOADING_NOTE_S:
@@ -212,14 +218,12 @@ def assign_roles(
                 ready[s] = m.system_status != mav.MAV_STATE_BOOT
                 if ready[s] and not was:
                     next_send[s] = -math.inf  # its role now, not at the next probe
-                    answered[s] = heard[s]
             elif kind == "COMMAND_ACK" and m.command == mav.MAV_CMD_REQUEST_MESSAGE:
                 # A companion without readiness probes refuses the probe: it
                 # answers commands, so its loop runs and its kernels are loaded.
                 if m.result not in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_TEMPORARILY_REJECTED) and not ready[s]:
                     ready[s] = True
                     next_send[s] = -math.inf
-                    answered[s] = heard[s]
             elif kind == "COMMAND_ACK" and m.command == ROLE_COMMAND:
                 answered[s] = heard[s]
                 if m.result == mav.MAV_RESULT_TEMPORARILY_REJECTED:
@@ -616,7 +620,7 @@ def _fly(
 
         results = assign_roles(
             link,
-            formation.roles,
+            {s: formation.roles[s] for s in formation.order()},
             comp_addr,
             stop=lambda: interrupted() or procs["sitl"].poll() is not None,
             exited=lambda s: companion(s).poll() is not None,

@@ -29,6 +29,7 @@ class ScriptedCompanion:
     ) -> None:
         self.sysid, self.boot_probes, self.reject_roles, self.legacy = sysid, boot_probes, reject_roles, legacy
         self.deaf = deaf  # answers probes, never a role
+        self.on_role = lambda: None
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
@@ -66,6 +67,7 @@ class ScriptedCompanion:
                         reply.append(self._heartbeat(mav.MAV_STATE_BOOT if booting else mav.MAV_STATE_STANDBY))
                 elif m.command == ROLE_COMMAND:
                     self.roles += 1
+                    self.on_role()
                     if self.deaf:
                         continue
                     if self.probes <= self.boot_probes:
@@ -103,6 +105,24 @@ def test_roles_wait_for_readiness_and_retry_a_temporary_refusal(link):
     assert res == {2: (mav.MAV_RESULT_ACCEPTED, 0)}
     assert c.probes >= 4 and c.roles == 3
     assert c.roles_before_ready == 0
+
+
+def test_no_role_before_every_companion_is_ready(link):
+    """1 is ready at once, 2 loads for three probes: 1's role waits for 2
+    (a follower given its role long before its leader would start without
+    the leader's state), then both go, and both are accepted."""
+    leader, follower = ScriptedCompanion(1, boot_probes=3), ScriptedCompanion(2)
+    seen: list[int] = []
+    follower.on_role = lambda: seen.append(leader.probes)
+    try:
+        res = assign_roles(
+            link, {1: ROLE, 2: ROLE}, {1: leader.addr, 2: follower.addr}, wait_ready=True, on_loading=None
+        )
+    finally:
+        leader.close()
+        follower.close()
+    assert res == {1: (mav.MAV_RESULT_ACCEPTED, 0), 2: (mav.MAV_RESULT_ACCEPTED, 0)}
+    assert seen and seen[0] > 3  # the follower's first role came after the leader's ready heartbeat
 
 
 def test_roles_with_companions_that_know_no_probe(link):
