@@ -280,57 +280,16 @@ def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None
     The children then find the cache filled instead of compiling the same
     kernels side by side. Returns the seconds it took."""
     from companion.core.jit import cache_is_warm
-    from companion.core.state import NX
     from companion.core.warmup import warm_up
+    from sim_backend.world import warm_up_world
 
     if not cache_is_warm() and say is not None:
         say(f"compiling controller kernels (first run only, about {COMPILE_ESTIMATE_S} s)")
     t0 = time.perf_counter()
     period = 1.0 / scenario.control_rate_hz
     warm_up(scenario.params, scenario.controller, period)
-    x = np.zeros(NX)
-    x[2] = -10.0  # hovering 10 m up, far from the ground
-    _companion_kernels(scenario, x, period)
-    # The simulator's plant and hover-hold: the kernels the SITL steps every vehicle with.
-    from sim_backend.hoverhold import HoverHold
-    from sim_backend.plant import Plant, transition
-
-    u = np.asarray(scenario.params.hover_input, dtype=float)
-    Plant(scenario.params, x.copy()).step(u, period, np.zeros(6))
-    transition(x, u, scenario.params, period)
-    HoverHold(scenario.params).command(x, x[[0, 1, 2, 8]].copy(), period)
-    for v in scenario.vehicles:  # where each vehicle starts (hover trim, still air)
-        v.initial_state(scenario.params)
+    warm_up_world(scenario)
     return time.perf_counter() - t0
-
-
-def _companion_kernels(scenario: Scenario, x: np.ndarray, period: float) -> None:
-    """The kernels a companion calls from Python around the controller's
-    update (its formation error and measure, its leaders' forecast, its
-    target, the ODOMETRY it shares): ``warm_up`` compiles them only inlined into the update, and
-    each is cached on its own; left cold, every companion compiled them at
-    its first step, all at once, seconds in which none of them answered."""
-    from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
-    from companion.core.prediction import constant_velocity_forecast
-    from companion.core.target import FormationTarget
-    from companion.mav.protocol import odometry_to_state, state_to_odometry
-
-    # The state every companion shares and the SITL streams (ODOMETRY, body twist).
-    odometry_to_state(state_to_odometry(x, 0))
-
-    n_steps = scenario.controller.horizon_steps
-    for scheme, desired, n_leaders in (
-        (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
-        (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
-        (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
-    ):
-        leaders = np.repeat(x[None, :], n_leaders, axis=0)
-        leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
-        nodes, _ = constant_velocity_forecast(leaders, n_steps, period, np.zeros(n_leaders))
-        target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
-        if scheme != TRACK:
-            y, _ = formation_output(scheme, x, nodes[:, 0], scenario.params, scenario.controller.yaw_relative)
-            error_into(scheme, y, target.at(0.5), np.empty(4))
 
 
 def cpu_ticks(pid: int) -> int | None:

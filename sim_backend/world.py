@@ -34,6 +34,7 @@ Flight modes (what drives the rotors; the SITL's HEARTBEAT custom_mode):
 from __future__ import annotations
 
 import math
+import time
 from collections import Counter, deque
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -389,3 +390,18 @@ class World:
 
     def takeoff(self, i: int, height_m: float) -> str | None:
         return self.autopilots[i].takeoff(height_m)
+
+
+def warm_up_world(scenario: Scenario, steps: int = 50) -> float:
+    """Every kernel the simulator steps its vehicles with (the plant, the
+    wind, the autopilot's hover-hold, the ground), once: a throwaway World
+    of the scenario flown for ``steps`` control periods on the failsafe.
+    Run before the simulator starts, so that its first steps do not compile
+    (or load) them while companions wait. Returns the seconds it took."""
+    t0 = time.perf_counter()
+    world = World.from_scenario(scenario)
+    dt = 1.0 / scenario.control_rate_hz
+    world.reset()
+    for _ in range(steps):
+        world.step(None, dt)
+    return time.perf_counter() - t0

@@ -15,27 +15,40 @@ import time
 import numpy as np
 
 from companion.core.design import ControllerConfig, make_controller
-from companion.core.formation import L_ALPHA, L_L, TRACK
+from companion.core.dynamics import hover_trim, rotation
+from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
+from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
+from companion.core.target import FormationTarget
 
 
 def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> float:
-    """One update of each scheme on a throwaway controller, so that the
-    first real update does not pay numba's cache load (0.1-0.4 s, which
-    left the group without this helicopter's state and its followers
-    holding at the start) or, on a cold cache, the compilation. Returns
-    the seconds it took."""
+    """Every kernel of the core that a program calls, once: one update of
+    each scheme on a throwaway controller, and the kernels called directly
+    around it (the formation outputs and errors, the leaders' forecast, the
+    target's transition, the rotation the shared states use, the hover
+    trim). numba caches each kernel on its own, and a kernel compiled only
+    inlined into the update is still cold when called directly: left out, a
+    companion compiled it at its first step, seconds in which it did not
+    answer. Returns the seconds it took."""
     t0 = time.perf_counter()
     x = np.zeros(NX)
     x[2] = -10.0
+    rotation(0.1, 0.2, 0.3)
+    hover_trim(params)
     for scheme, desired, n_leaders in (
         (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
         (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),
         (L_L, (4.0, 4.0, math.pi / 3, 0.0), 2),
     ):
         ctrl = make_controller(params, config, scheme, np.array(desired), 4.0)
-        nodes = np.repeat(x[None, None, :], ctrl.ocp.n_steps + 1, axis=1).repeat(n_leaders, axis=0)
-        nodes[:, :, 0] += 4.0 + 4.0 * np.arange(n_leaders)[:, None]
-        ctrl.update(0.0, x, nodes, period, leader_rates=np.zeros_like(nodes))
+        leaders = np.repeat(x[None, :], n_leaders, axis=0)
+        leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
+        nodes, rates = constant_velocity_forecast(leaders, ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(n_leaders))
+        ctrl.update(0.0, x, nodes, period, leader_rates=rates)
+        target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
+        if scheme != TRACK:
+            y, _ = formation_output(scheme, x, nodes[:, 0], params, config.yaw_relative)
+            error_into(scheme, y, target.at(0.5), np.empty(4))
     return time.perf_counter() - t0

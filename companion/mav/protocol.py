@@ -60,6 +60,7 @@ def vehicle_port(sysid: int, base: int = VEHICLE_BASE_PORT) -> int:
 def companion_port(sysid: int, base: int = VEHICLE_BASE_PORT) -> int:
     return base + COMPANION_PORT_OFFSET + sysid
 
+
 # Reason codes in COMMAND_ACK.result_param2 when a role is refused.
 REASONS = {
     1: "unknown scheme",
