@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.flight import Flight
 
 from companion.config.loader import load_heli_params
 from companion.config.statelog import read_state_log
 from companion.core.formation import L_ALPHA, formation_output
-from support.flight import Flight
 
 pytestmark = pytest.mark.board
 
