@@ -18,6 +18,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import selectors
 import socket
 import subprocess
@@ -86,9 +87,13 @@ def run_on_board(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def board() -> dict:
+def board(request) -> dict:
     """The board, built or brought up to date (heliform re-installed when the
-    checkout changed); its report of itself."""
+    checkout changed); its report of itself. Only when asked for by the
+    marker (``-m board``): a run without a mark expression skips these tests
+    even where the configuration does not deselect them."""
+    if not re.search(r"(?<!not )\bboard\b", request.config.getoption("markexpr") or ""):
+        pytest.skip("opt-in: python -m pytest -m board tests/deploy/test_arm64_board.py")
     r = subprocess.run(
         [sys.executable, str(SCRIPT), "setup", str(BOARD)], capture_output=True, text=True, timeout=STALL_GUARD_S
     )
