@@ -150,12 +150,12 @@ def test_the_kernels_compile_and_the_cache_is_the_boards(board, prepared):
 
 def test_the_kernels_compute_the_same_on_the_board(board, prepared):
     """Fifty C/GMRES updates of helicopter 2's controller from its start
-    state, natively and under emulation. The reference is the native run;
-    the tolerance, 1e-9 N·m or N of each input over its scale, covers the
-    two ISAs' different rounding (FMA contraction, libm) carried through
-    the continuation, while a kernel that miscompiled or a wrong constant
-    changes the inputs by far more (the first update alone moves them by
-    whole percent)."""
+    state, natively and under emulation; the reference is the native run.
+    Tolerance 1e-6 of each input's scale: C/GMRES's forward differences
+    (h = 1e-8) turn last-bit rounding differences into about eps/h = 1e-8,
+    and numba against the plain-Python fallback on the same x86 machine
+    differ by 4.5e-8 (the board by the same); a helicopter mass off by
+    1e-5 of itself already moves three of the four inputs by 1e-5."""
     board_u = np.array(json.loads(run_on_board("-c", CONTROLS).stdout.strip().splitlines()[-1]))
     r = subprocess.run([sys.executable, "-c", CONTROLS], cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
@@ -165,9 +165,9 @@ def test_the_kernels_compute_the_same_on_the_board(board, prepared):
     scale = np.maximum(np.abs(native_u).max(axis=0), 1e-3)
     diff = np.abs(board_u - native_u).max(axis=0) / scale
     print(f"\nboard vs native inputs, max relative difference per input: {diff}")
-    assert np.all(diff < 1e-9), diff
+    assert np.all(diff < 1e-6), diff
     # And the inputs do change over the 50 updates (the comparison is not of constants).
-    assert np.all(np.ptp(native_u, axis=0) > 1e-6 * scale)
+    assert np.all(np.ptp(native_u, axis=0) > 1e-3 * scale)
 
 
 def mavlink_frames(buf: bytearray) -> list[bytes]:
@@ -250,6 +250,83 @@ class SerialBridge:
         self.sock.close()
         os.close(self.master)
         os.close(self.slave)
+
+
+# On the board: the vehicle link's serial form through pyserial and the
+# stream decoder, against a pseudo-terminal at 921600 baud.
+SERIAL_ECHO = """
+import json, selectors, sys
+from pymavlink.dialects.v20 import common as mav
+from companion.mav.codec import Codec, StreamDecoder
+from companion.mav.link import open_link, parse_address
+link = open_link(parse_address(sys.argv[1] + ",921600"))
+codec = Codec(2, 191)
+decoder = StreamDecoder(codec)
+link.send(codec.encode(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)))
+sel = selectors.DefaultSelector()
+sel.register(link.fileno(), selectors.EVENT_READ)
+seen = []
+while len(seen) < int(sys.argv[2]):
+    sel.select(1.0)
+    for data, _ in link.receive():
+        seen += [m.time_boot_ms for m in decoder.feed(data) if m.get_type() == "ATTITUDE"]
+link.send(codec.encode(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)))
+print(json.dumps({"link": type(link).__name__, "times": seen, "counters": dict(codec.counters)}))
+"""
+
+
+def test_the_serial_link_works_on_the_board(board):
+    """The board's companion opens a pseudo-terminal as ``DEVICE,921600``
+    (pyserial on aarch64), sends a HEARTBEAT, and frames 200 ATTITUDE
+    messages that arrive in pieces of odd sizes, with noise between some
+    of them, exactly once each and in order."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from companion.mav.codec import Codec
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    n = 200
+    proc = subprocess.Popen(
+        board_argv("-c", SERIAL_ECHO, os.ttyname(slave), str(n)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        heard = bytearray()
+        sel = selectors.DefaultSelector()
+        sel.register(master, selectors.EVENT_READ)
+        t0 = time.monotonic()
+        while not mavlink_frames(heard):
+            assert proc.poll() is None, proc.communicate()[1]
+            assert time.monotonic() - t0 < STALL_GUARD_S
+            if sel.select(1.0):
+                heard += os.read(master, 4096)
+        codec = Codec(1, 1)
+        # A stray start marker, whose "frame" fails: the decoder can tell only
+        # once the length it claims (up to 280 bytes) has arrived, so the last
+        # 20 frames come clean, as a live link would go on sending.
+        noise = b"\x00\xfd"
+        stream = b"".join(
+            codec.encode(mav.MAVLink_attitude_message(k, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+            + (noise if k % 7 == 3 and k < n - 20 else b"")
+            for k in range(n)
+        )
+        pieces = [stream[i : i + 37] for i in range(0, len(stream), 37)]  # 37: never a frame boundary
+        for piece in pieces:
+            os.write(master, piece)
+        out, err = proc.communicate(timeout=STALL_GUARD_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+        os.close(slave)
+    assert proc.returncode == 0, err
+    report = json.loads(out.strip().splitlines()[-1])
+    assert report["link"] == "SerialLink"
+    assert report["times"] == list(range(n)), report
+    assert report["counters"].get("stream_skipped_bytes", 0) > 0, report  # the noise was seen and skipped
 
 
 def slot_error(rec: np.ndarray, k: int) -> np.ndarray:
