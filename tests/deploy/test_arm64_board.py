@@ -403,7 +403,10 @@ def test_helicopter_2_flies_from_the_board(board, prepared, tmp_path, link):
     # It had to fly there: it started a metre and 20 degrees off.
     assert abs(e0[0]) + SLOT[0] * abs(e0[1]) > 0.5, e0
     sitl = json.loads((tmp_path / "sitl.json").read_text())
+    # Counters appear once counted: no key, no miss. Every step had the
+    # board's command for helicopter 2.
     assert sum(v.get("lockstep_misses", 0) for v in sitl["vehicles"].values()) == 0, sitl
+    assert sitl["vehicles"]["2"]["actuator_commands"] >= sitl["steps"] >= round(FLIGHT_S * 100), sitl
     if bridge is not None:
         up, down = bridge.to_vehicle / t_end, bridge.to_companion / t_end
         print(f"serial: {up:.0f} B/s to the vehicle, {down:.0f} B/s to the companion (wire: {SERIAL_BYTES_PER_S:.0f})")
