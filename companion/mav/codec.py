@@ -352,6 +352,12 @@ class StreamDecoder:
             c["stream_skipped_bytes"] += start - pos
             pos = start
             if buf[start] == 0xFD:
+                if start + 3 <= n and buf[start + 2] & ~1:
+                    # No MAVLink 2 frame has incompat flags beyond signing: a
+                    # marker in noise, rejected now rather than after waiting
+                    # for up to 280 bytes it claims.
+                    pos = start + 1
+                    continue
                 if start + 10 > n:
                     break
                 end = start + buf[start + 1] + 12 + (13 if buf[start + 2] & 1 else 0)

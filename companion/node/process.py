@@ -32,7 +32,7 @@ from companion.config.scenario import Scenario
 from companion.core.formation import TRACK
 from companion.core.path import VirtualLeader
 from companion.mav.codec import Codec, mav
-from companion.mav.link import Address, AddressError, udp_socket
+from companion.mav.link import Address, AddressError, Link, open_link, udp_socket
 from companion.mav.protocol import (
     COMPANION_COMPID,
     REASONS,
@@ -70,13 +70,19 @@ class CompanionOptions:
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
 
 
-def open_sockets(options: CompanionOptions) -> tuple[socket.socket, socket.socket]:
-    """(vehicle, network) sockets; AddressError naming the address that cannot be bound."""
+def open_sockets(options: CompanionOptions) -> tuple[Link, socket.socket]:
+    """(vehicle link, network socket); AddressError naming the address that
+    cannot be bound, connected or opened."""
     try:
         net = udp_socket(options.listen.sockaddr)
     except AddressError as exc:
         raise AddressError(f"--listen {options.listen}: {exc}") from None
-    return udp_socket(None), net
+    try:
+        vehicle = open_link(options.vehicle)
+    except AddressError as exc:
+        net.close()
+        raise AddressError(f"--vehicle {options.vehicle}: {exc}") from None
+    return vehicle, net
 
 
 @dataclass
@@ -102,13 +108,13 @@ class LoopStats:
 class Companion:
     """The loop around a vehicle link, a formation network, a supervisor and a control step."""
 
-    def __init__(self, options: CompanionOptions, vehicle_sock: socket.socket, net_sock: socket.socket) -> None:
+    def __init__(self, options: CompanionOptions, vehicle_link: Link, net_sock: socket.socket) -> None:
         self.o = o = options
         sc = o.scenario
         self.params = sc.params
         self.period = 1.0 / sc.control_rate_hz
         self.codec = Codec(o.sysid, COMPANION_COMPID, o.signing)
-        self.vehicle = VehicleLink(vehicle_sock, o.vehicle, o.sysid, self.codec)
+        self.vehicle = VehicleLink(vehicle_link, o.sysid, self.codec)
         self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period)
         path = VirtualLeader(sc.path) if sc.path is not None else None
         known = set(o.known_sysids or sc.sysids)
@@ -119,7 +125,8 @@ class Companion:
         self.solved_ms = -1  # the vehicle time [ms] of the last step the controller ran for
         self.warmup_s = math.nan  # set by the caller that loaded the kernels
         self._sel = selectors.DefaultSelector()
-        self._sel.register(vehicle_sock, selectors.EVENT_READ, "vehicle")
+        self._vehicle_fd = vehicle_link.fileno()
+        self._sel.register(self._vehicle_fd, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
         self._next_heartbeat = 0.0
@@ -217,6 +224,13 @@ class Companion:
     def _pump(self, timeout: float, network_only: bool = False) -> bool:
         """Handle what arrives within ``timeout``; True if a new own state came."""
         new_state = False
+        fd = self.vehicle.link.fileno()
+        if fd != self._vehicle_fd:  # a TCP link that reconnected has a new socket
+            if self._vehicle_fd >= 0:
+                self._sel.unregister(self._vehicle_fd)
+            if fd >= 0:
+                self._sel.register(fd, selectors.EVENT_READ, "vehicle")
+            self._vehicle_fd = fd
         for key, _ in self._sel.select(timeout=max(timeout, 0.0)):
             now = time.monotonic()
             if key.data == "vehicle":
@@ -347,7 +361,7 @@ class Companion:
 
     def close(self) -> None:
         self._sel.close()
-        self.vehicle.sock.close()
+        self.vehicle.link.close()
         self.net.sock.close()
 
 

@@ -1,22 +1,24 @@
 """One autopilot: telemetry in, a state out; set-points and mode commands in, MAVLink out.
 
-The socket is handed in. A new state is a pair ATTITUDE + LOCAL_POSITION_NED
-with the same ``time_boot_ms``, later than the last one: the vehicle's clock
-is the companion's time (simulated time in lockstep).
+The link is handed in (``companion.mav.link.open_link``: UDP, TCP or a
+serial device). Datagrams are decoded one by one; TCP and serial bytes go
+through a stream decoder that reassembles frames. A new state is a pair
+ATTITUDE + LOCAL_POSITION_NED with the same ``time_boot_ms``, later than
+the last one: the vehicle's clock is the companion's time (simulated time
+in lockstep).
 """
 
 from __future__ import annotations
 
 import math
-import socket
 from collections import Counter
 
 import numpy as np
 
 from companion.core.params import HeliParams
 from companion.mav.actuators import input_to_controls
-from companion.mav.codec import Codec, mav
-from companion.mav.link import Address
+from companion.mav.codec import Codec, StreamDecoder, mav
+from companion.mav.link import Link
 
 MAX_DATAGRAMS_PER_PUMP = 256
 
@@ -25,9 +27,12 @@ class VehicleLink:
     """The vehicle's last state ``x`` at its time ``t`` [s], its mode and
     arming, and the wall time its telemetry was last heard (``link_wall``)."""
 
-    def __init__(self, sock: socket.socket, vehicle: Address, sysid: int, codec: Codec) -> None:
-        self.sock = sock
-        self.addr = vehicle.sockaddr
+    def __init__(self, link: Link, sysid: int, codec: Codec) -> None:
+        self.link = link
+        # udpout: only the vehicle's own address is the vehicle; a bound
+        # udpin, TCP or serial link hears only its autopilot anyway.
+        self.addr = link.address.sockaddr if link.address.mode == "out" else None
+        self._stream = StreamDecoder(codec) if link.stream else None
         self.sysid = sysid
         self.codec = codec
         self.counters: Counter[str] = Counter()
@@ -43,26 +48,20 @@ class VehicleLink:
     # ------------------------------------------------------------ in
 
     def drain(self, now: float) -> bool:
-        """Every datagram waiting; True if a new state came."""
+        """Everything waiting on the link; True if a new state came."""
         new = False
-        for _ in range(MAX_DATAGRAMS_PER_PUMP):
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                self.counters["rx_errors"] += 1
-                break
+        for data, addr in self.link.receive()[:MAX_DATAGRAMS_PER_PUMP]:
             new |= self.receive(data, addr, now)
         return new
 
-    def receive(self, data: bytes, addr: tuple[str, int], now: float) -> bool:
-        """One datagram; True if it completed a new state."""
-        if addr != self.addr:  # the vehicle socket hears its vehicle only
+    def receive(self, data: bytes, addr: object, now: float) -> bool:
+        """One datagram (or stream chunk); True if it completed a new state."""
+        if self.addr is not None and addr != self.addr:  # the vehicle socket hears its vehicle only
             self.counters["rejected_not_vehicle"] += 1
             return False
         new = False
-        for m in self.codec.decode(data):
+        msgs = self._stream.feed(data) if self._stream is not None else self.codec.decode(data)
+        for m in msgs:
             if m.get_srcSystem() != self.sysid:
                 continue
             kind = m.get_type()
@@ -121,9 +120,7 @@ class VehicleLink:
     # ------------------------------------------------------------ out
 
     def send(self, msg) -> None:
-        try:
-            self.sock.sendto(self.codec.encode(msg), self.addr)
-        except OSError:
+        if not self.link.send(self.codec.encode(msg)):
             self.counters["tx_errors"] += 1
 
     def command(self, u: np.ndarray, stamp_ms: int, params: HeliParams) -> None:

@@ -99,7 +99,11 @@ class Flight:
             args += ["--duration", str(duration)]
         self.procs["sitl"] = self._popen("sitl", args + list(extra))
 
-    def start_companion(self, sysid: int, group: list[int], *role: str, duration: float | None = None) -> None:
+    def start_companion(
+        self, sysid: int, group: list[int], *role: str, duration: float | None = None, vehicle: str | None = None
+    ) -> None:
+        """Companion ``sysid`` on its vehicle (``vehicle``: another link than
+        the SITL's UDP port, e.g. a serial device or a TCP server)."""
         args = [
             PY,
             "-m",
@@ -109,7 +113,7 @@ class Flight:
             "--config",
             str(self.scenario),
             "--vehicle",
-            f"udpout:127.0.0.1:{self.base + sysid}",
+            vehicle or f"udpout:127.0.0.1:{self.base + sysid}",
             "--listen",
             f"udpin:127.0.0.1:{self.net_port(sysid)}",
             "--network",
