@@ -92,14 +92,15 @@ def help_text(*prefix: str) -> str:
 
 
 def subcommands(cmd: str) -> set[str]:
-    """The subcommands a heliform command's --help lists: ``{a,b,c}``, or
-    argparse's listing under a ``COMMAND`` metavar (one name per line)."""
+    """The subcommands a heliform command's --help lists: argparse's listing
+    under a ``COMMAND`` metavar (one name per line), or those its epilog
+    names as ``'CMD NAME'`` (a subcommand parsed before the main parser).
+    Choices of an option (``{a,b}``) are not subcommands."""
     text = help_text(cmd)
-    m = re.search(r"\{([\w,-]+)\}", text)
-    if m:
-        return set(m.group(1).split(","))
     m = re.search(r"^  COMMAND\n(.*?)^\S", text, re.M | re.S)
-    return set(re.findall(r"^    (\w[\w-]*)", m.group(1), re.M)) if m else set()
+    if m:
+        return set(re.findall(r"^    (\w[\w-]*)", m.group(1), re.M))
+    return set(re.findall(rf"'{re.escape(cmd)} (\w[\w-]*)", " ".join(text.split())))
 
 
 def flags_of(argv: list[str]) -> list[str]:
