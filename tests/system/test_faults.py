@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import yaml
 from pymavlink import mavutil
+from support.flight import free_block
 
 from companion.config.statelog import read_state_log
 from companion.mav.codec import Codec
@@ -47,7 +48,12 @@ def chain_scenario(tmp: Path, duration: float = 30.0) -> Path:
 def start_fly(out: Path, scenario: Path, *extra: str) -> subprocess.Popen:
     log = open(out.parent / f"{out.name}.gcs.log", "w")  # noqa: SIM115 - lives as long as the process
     return subprocess.Popen(
-        [sys.executable, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), "--no-progress", *extra],
+        [
+            sys.executable,
+            *("-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), "--no-progress"),
+            *("--base-port", str(free_block())),  # never the default ports another flight may hold
+            *extra,
+        ],
         cwd=out.parent,
         stdout=log,
         stderr=subprocess.STDOUT,

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.flight import free_block
 
 from companion.config.statelog import read_state_log
 from companion.mav.codec import REJECTIONS, Codec, mav
@@ -160,6 +161,8 @@ def fly(out: Path) -> subprocess.Popen:
             "--out",
             str(out),
             "--no-progress",
+            "--base-port",
+            str(free_block()),
         ],
         cwd=out.parent,
         stdout=subprocess.PIPE,
