@@ -200,28 +200,26 @@ def test_bench_is_gone_with_a_pointer():
 def test_prepare_with_a_read_only_home_and_package(tmp_path):
     """``prepare`` compiles into the per-user cache, prints where and how fast,
     and writes nothing beside the sources (HOME not writable)."""
-    home = tmp_path / "home"
-    home.mkdir()
-    home.chmod(0o500)
-    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME",)}
-    env["HOME"] = str(home)
+    # /proc refuses new folders to everyone, root included: a service user's
+    # home. The cache must then go to a per-user folder in the temporary directory.
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR")}
+    env |= {"HOME": "/proc/heliform-no-home", "TMPDIR": str(tmp)}
     env["PYTHONDONTWRITEBYTECODE"] = "1"  # Python's own .pyc files are not the question here
     before = {p: p.stat().st_mtime_ns for p in (ROOT / "companion").rglob("*")}
-    try:
-        out = subprocess.run(
-            [sys.executable, "-m", "companion.cli", "prepare", "--updates", "50"],
-            cwd=tmp_path,
-            capture_output=True,
-            text=True,
-            timeout=600,
-            env=env,
-        )
-    finally:
-        home.chmod(0o700)
+    out = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "prepare", "--updates", "50"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+    )
     assert out.returncode == 0, out.stderr
     assert "kernel cache" in out.stdout and "kernels ready in" in out.stdout
     for scheme in ("track", "l-alpha", "l-l"):
         assert any(line.strip().startswith(scheme) and "median" in line for line in out.stdout.splitlines())
     after = {p: p.stat().st_mtime_ns for p in (ROOT / "companion").rglob("*")}
     assert after == before  # no __pycache__ or numba index written beside the sources
-    assert not any(home.iterdir())
+    assert any(tmp.glob("heliform-*/heliform-*/**/*.nbi")), list(tmp.rglob("*"))[:10]
