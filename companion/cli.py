@@ -22,8 +22,6 @@ import sys
 # steal the core a 100 Hz loop runs on (the core uses no BLAS on that path).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-NETWORK_BASE_PORT = 14700
-
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
@@ -116,7 +114,7 @@ def _main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from companion.config.loader import ConfigError
     from companion.mav.link import AddressError, parse_address
-    from companion.mav.protocol import RoleError, validate_role
+    from companion.mav.protocol import RoleError, companion_port, validate_role, vehicle_port
     from companion.mav.signing import KeyFileError, signing_from_args
 
     if not 1 <= args.sysid <= 250:
@@ -125,8 +123,8 @@ def _main(argv: list[str] | None = None) -> int:
         from companion.config.scenario import load_scenario
         from companion.node.process import Companion, CompanionOptions, open_sockets
 
-        vehicle = parse_address(args.vehicle or f"udpout:127.0.0.1:{14560 + args.sysid}")
-        listen = parse_address(args.listen or f"udpin:127.0.0.1:{NETWORK_BASE_PORT + args.sysid}")
+        vehicle = parse_address(args.vehicle or f"udpout:127.0.0.1:{vehicle_port(args.sysid)}")
+        listen = parse_address(args.listen or f"udpin:127.0.0.1:{companion_port(args.sysid)}")
         if listen.mode != "in":
             raise AddressError(f"--listen {listen}: must be udpin:HOST:PORT")
         network = [parse_address(a) for a in args.network]
@@ -135,7 +133,7 @@ def _main(argv: list[str] | None = None) -> int:
                 ids = [int(v) for v in args.group.split(",") if v.strip()]
             except ValueError:
                 raise AddressError(f"--group {args.group!r}: expected comma-separated system ids") from None
-            network += [parse_address(f"udpout:127.0.0.1:{NETWORK_BASE_PORT + i}") for i in ids if i != args.sysid]
+            network += [parse_address(f"udpout:127.0.0.1:{companion_port(i)}") for i in ids if i != args.sysid]
         scenario = load_scenario(args.config)
         role = _initial_role(args, parser)
         known = set(scenario.sysids)

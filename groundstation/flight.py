@@ -32,12 +32,18 @@ import numpy as np
 from companion.config.scenario import Scenario
 from companion.mav.codec import Codec, mav, split_frames
 from companion.mav.link import AddressError
-from companion.mav.protocol import COMPANION_COMPID, GCS_SYSID, ROLE_COMMAND, Role, role_to_command
+from companion.mav.protocol import (
+    COMPANION_COMPID,
+    COMPANION_PORT_OFFSET,
+    GCS_SYSID,
+    ROLE_COMMAND,
+    Role,
+    role_to_command,
+)
 from companion.mav.signing import Signing, load_signing_key
 from groundstation.formation import Formation
 
 GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190
-COMPANION_PORT_OFFSET = 140  # companion N listens on base + 140 + N
 REJOIN_S = 10.0  # a restarted companion's way back to its slot
 RUNS = Path("runs")
 

@@ -44,12 +44,12 @@ import numpy as np
 from companion.config.scenario import GustSpec, Scenario, TurbulenceSpec
 from companion.core.params import HeliParams
 from companion.core.state import NX
+from companion.mav.protocol import HOVER_HOLD, LAND, OFFBOARD, STANDBY
 from sim_backend.hoverhold import HoverHold
 from sim_backend.plant import step_into
 from sim_backend.wind import Wind
 
 NU = 4  # rotor inputs per helicopter
-STANDBY, HOVER_HOLD, OFFBOARD, LAND = 0, 1, 2, 3
 MODE_NAMES = {STANDBY: "STANDBY", HOVER_HOLD: "HOVER_HOLD", OFFBOARD: "OFFBOARD", LAND: "LAND"}
 LAND_SPEED_MPS = 0.5
 STARTS = ("ground", "air", "offboard")

@@ -48,6 +48,10 @@ GCS_SYSID = 255
 # VEHICLE_BASE_PORT + N, companion N's formation network on
 # VEHICLE_BASE_PORT + COMPANION_PORT_OFFSET + N (14700 + N by default),
 # and the user's ground station (QGroundControl, MAVProxy) on 14550.
+# heliform's SITL vehicles' custom modes (HEARTBEAT.custom_mode,
+# docs/sitl.md); real autopilots use their own (companion/mav/autopilots.py).
+STANDBY, HOVER_HOLD, OFFBOARD, LAND = 0, 1, 2, 3
+
 VEHICLE_BASE_PORT = 14560
 COMPANION_PORT_OFFSET = 140
 GCS_PORT = 14550

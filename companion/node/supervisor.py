@@ -31,6 +31,8 @@ from companion.mav.protocol import (
     FLYING,
     HOLD_LEADER_LOST,
     HOLD_REINIT,
+    HOVER_HOLD,
+    OFFBOARD,
     STATE_NAMES,
     VEHICLE_LOST,
     WAITING,
@@ -39,7 +41,6 @@ from companion.mav.protocol import (
     validate_role,
 )
 
-HOVER_HOLD, OFFBOARD = 1, 2  # the vehicle's custom modes (docs/sitl.md)
 REINIT_HOLD_S = 0.5  # simulated seconds in hover-hold after a failed solve
 MODE_RETRY_S = 0.5  # wall seconds between mode requests the vehicle has not confirmed
 
