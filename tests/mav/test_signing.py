@@ -1,4 +1,4 @@
-"""MAVLink 2 signing (issue 6, item 1): key files, the codec's policy
+"""MAVLink 2 signing: key files, the codec's policy
 against pymavlink's own signer and verifier, the SITL and a whole flight."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The companion over real UDP against the SITL, all as processes (issue 4)."""
+"""The companion over real UDP against the SITL, all as processes."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Process faults and logs (issue 6, items 4 and 5): kill a companion, the
+"""Process faults and logs: kill a companion, the
 ground station or the simulator mid-flight; interrupt ``fly`` at any moment.
 Real processes, real signals; what happened is read from the flight's own
 logs (the tlog's receive times, the state log, the summaries)."""

@@ -1,4 +1,4 @@
-"""Hostile input at every UDP port heliform opens (issue 6, item 2).
+"""Hostile input at every UDP port heliform opens.
 
 A lockstep flight is deterministic: the same seed gives the same state log
 bit for bit. So the test flies the same short flight twice, the second time
