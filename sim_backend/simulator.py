@@ -152,6 +152,7 @@ class Simulator:
         for v in self.vehicles:
             v.telemetry(self.t, clock)
         start = time.monotonic()
+        next_repeat = start + self.options.lockstep_timeout_s
         self._pump(0.0)
         waiting = [v for v in self.vehicles if v.awaiting(t_us)]
         while waiting:
@@ -168,6 +169,15 @@ class Simulator:
             waiting = [v for v in waiting if v not in late]
             if not waiting:
                 break
+            if now >= next_repeat:
+                # Still waiting: a datagram may have been lost (the state, a
+                # command, or a leader's state a follower waits for). Every
+                # vehicle's state of this step goes out again; a companion
+                # that solved it already answers with the same command and
+                # publishes its state again, so nothing numeric changes.
+                next_repeat = now + self.options.lockstep_timeout_s
+                for v in self.vehicles:
+                    v.repeat_state()
             self._pump(0.05)
             waiting = [v for v in waiting if v.awaiting(t_us)]
         if not self._gate_open:

@@ -450,6 +450,20 @@ class SimVehicle:
                 except OSError:
                     self.counters["tx_errors"] += 1
 
+    def repeat_state(self) -> None:
+        """Lockstep: send this step's state (ATTITUDE + LOCAL_POSITION_NED)
+        to every peer again. A datagram lost on the way (the state, or the
+        command it asked for) would otherwise stall the step for as long as
+        the companion lives; a companion answers a state it has already
+        solved with the same command again (docs/sitl.md)."""
+        data = self._frame("ATTITUDE") + self._frame("LOCAL_POSITION_NED")
+        for d in list(self.peers):
+            try:
+                self.sock.sendto(data, d)
+            except OSError:
+                self.counters["tx_errors"] += 1
+        self.counters["lockstep_repeats"] += 1
+
     def _frame(self, name: str) -> bytes:
         """The encoded stream message; the two sent at the control rate take
         the fast path (byte-identical to pymavlink's, tested)."""

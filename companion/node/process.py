@@ -149,10 +149,16 @@ class Companion:
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 self.net.publish(self.vehicle.x, round(self.vehicle.t * 1e6), time.monotonic())
                 self._control()
+            elif self.vehicle.repeated and self.vehicle.repeat_command():
+                # The simulator repeats a step it still waits for (lockstep, a
+                # datagram lost): the same command again, and our state again
+                # for followers that may have lost it. Nothing is solved twice.
+                self.net.publish(self.vehicle.x, round(self.vehicle.t * 1e6), time.monotonic())
             elif self._unsolved() and self._leaders_fresh():
                 # The clock stands still (a lockstep start gate) and this step's
                 # leader data has now come, or its first role: solve it now.
                 self._control()
+            self.vehicle.repeated = False
             self._housekeeping(time.monotonic())
         return self.summary()
 

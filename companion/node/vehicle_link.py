@@ -43,6 +43,8 @@ class VehicleLink:
         self.link_wall = -math.inf
         self.mode = -1
         self.armed = False
+        self.repeated = False  # the current state came again (lockstep: a datagram may be lost)
+        self._last_command = None  # (stamp_ms, controls) of the last actuator command
         self._pending: dict[int, list] = {}
 
     # ------------------------------------------------------------ in
@@ -80,6 +82,8 @@ class VehicleLink:
     def _part(self, m, kind: str, now: float) -> bool:
         ms = m.time_boot_ms
         if ms <= self.last_ms:
+            if ms == self.last_ms and kind == "LOCAL_POSITION_NED":
+                self.repeated = True  # the simulator repeats a step it still waits for
             return False
         slot = self._pending.setdefault(ms, [None, None])
         slot[0 if kind == "LOCAL_POSITION_NED" else 1] = m
@@ -125,9 +129,20 @@ class VehicleLink:
 
     def command(self, u: np.ndarray, stamp_ms: int, params: HeliParams) -> None:
         """SET_ACTUATOR_CONTROL_TARGET for step ``stamp_ms`` (docs/actuators.md)."""
-        controls = input_to_controls(u, params)
-        self.send(mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, self.sysid, 1, controls.tolist()))
+        controls = input_to_controls(u, params).tolist()
+        self._last_command = (stamp_ms, controls)
+        self.send(mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, self.sysid, 1, controls))
         self.counters["commands"] += 1
+
+    def repeat_command(self) -> bool:
+        """The last actuator command again, encoded anew (a resent signed
+        frame would be a replay), if it answered the current state."""
+        if self._last_command is None or self._last_command[0] != self.last_ms:
+            return False
+        stamp_ms, controls = self._last_command
+        self.send(mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, self.sysid, 1, controls))
+        self.counters["commands_repeated"] += 1
+        return True
 
     def request_mode(self, mode: int) -> None:
         """Arm (if not armed) and ask for custom ``mode``."""

@@ -12,6 +12,7 @@ bit.
 
 from __future__ import annotations
 
+import json
 import os
 import selectors
 import socket
@@ -75,6 +76,41 @@ class Bridge(threading.Thread):
                         self.counts["to_sitl"] += 1
 
 
+class LossyRelay(threading.Thread):
+    """UDP between a companion and its vehicle that loses chosen datagrams
+    each way (by count: the same ones on any machine)."""
+
+    def __init__(self, udp_port: int, drop_up: set[int], drop_down: set[int]) -> None:
+        super().__init__(daemon=True)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.up.bind(("127.0.0.1", 0))
+        self.target = ("127.0.0.1", udp_port)
+        self.drop_up, self.drop_down = drop_up, drop_down
+        self.counts = {"up": 0, "down": 0, "dropped": 0}
+        self.companion = None
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self.sock, selectors.EVENT_READ, "up")
+        sel.register(self.up, selectors.EVENT_READ, "down")
+        while not self.stop.is_set():
+            for key, _ in sel.select(0.1):
+                data, addr = key.fileobj.recvfrom(65535)
+                way = key.data
+                n = self.counts[way] = self.counts[way] + 1
+                if n in (self.drop_up if way == "up" else self.drop_down):
+                    self.counts["dropped"] += 1
+                    continue
+                if way == "up":
+                    self.companion = addr
+                    self.up.sendto(data, self.target)
+                elif self.companion is not None:
+                    self.sock.sendto(data, self.companion)
+
+
 def fly(tmp_path, name: str, link: str) -> np.ndarray:
     out = tmp_path / name
     out.mkdir()
@@ -93,6 +129,10 @@ def fly(tmp_path, name: str, link: str) -> np.ndarray:
             master, slave = os.openpty()
             vehicle = f"{os.ttyname(slave)},921600"
             bridge = Bridge(f.base + 2, fd=master)
+        elif link == "lossy":
+            # Commands lost on the way up, states on the way down, mid-flight.
+            bridge = LossyRelay(f.base + 2, drop_up={200, 201, 350}, drop_down={260, 400, 401})
+            vehicle = f"udpout:127.0.0.1:{bridge.sock.getsockname()[1]}"
         elif link == "tcp":
             server = socket.socket()
             server.bind(("127.0.0.1", 0))
@@ -104,7 +144,9 @@ def fly(tmp_path, name: str, link: str) -> np.ndarray:
         f.start_companion(1, [1, 2], "--role", "leader")
         f.start_companion(2, [1, 2], *BEHIND, vehicle=vehicle)
         assert f.wait("sitl", timeout=600) == 0, f.log("sitl")
-        if bridge is not None:
+        if isinstance(bridge, LossyRelay):
+            assert bridge.counts["dropped"] == 6, bridge.counts
+        elif bridge is not None:
             assert bridge.counts["to_sitl"] > 600 and bridge.counts["to_companion"] > 600, bridge.counts
     finally:
         if bridge is not None:
@@ -143,3 +185,18 @@ def test_a_missing_serial_device_is_one_message(tmp_path):
         f"heliform-companion: --vehicle {tmp_path}/ttyNONE,921600: cannot open serial device "
         f"{tmp_path}/ttyNONE: No such file or directory"
     ], r.stderr
+
+
+@pytest.mark.slow
+def test_lost_datagrams_in_lockstep_are_asked_for_again(tmp_path):
+    """A command or a state lost between a companion and its vehicle: the
+    simulator repeats the state it still waits for, the companion answers
+    with the same command, and the flight is the loss-free one bit for bit."""
+    clean = fly(tmp_path, "clean", "udp")
+    lossy = fly(tmp_path, "lossy", "lossy")
+    assert np.array_equal(lossy, clean), f"first difference at step {np.argmax(np.any(lossy != clean, 1))}"
+    sitl = json.loads((tmp_path / "lossy" / "sitl.json").read_text())
+    assert sitl["vehicles"]["2"].get("lockstep_misses", 0) == 0
+    assert sitl["vehicles"]["2"].get("lockstep_repeats", 0) >= 1
+    companion = json.loads((tmp_path / "lossy" / "companion2.json").read_text())
+    assert companion["counters"].get("commands_repeated", 0) >= 1

@@ -280,8 +280,10 @@ def test_invalid_frames_at_every_port_change_nothing(tmp_path):
         # The absurd valid frames, each refused by what it means.
         for key in ("rejected_nonfinite", "rejected_absurd", "rejected_stamp", "rejected_group", "rejected_param_set"):
             assert v.get(key, 0) >= 1, (key, s, v)
-        assert v["actuator_commands"] == 800  # the companion's, one per step, all taken
         c = json.loads((hostile / f"companion{s}.json").read_text())
+        # The companion's, one per step, all taken (and any a stalled step
+        # asked for again: the SITL repeats a state it waits for too long).
+        assert v["actuator_commands"] == 800 + c["counters"].get("commands_repeated", 0)
         assert codec_rejections(c["codec"]) >= mutated(f"companion{s} network"), c
         # The vehicle-side socket hears its vehicle only: everything else, counted one by one.
         assert c["counters"]["rejected_not_vehicle"] == sent[f"companion{s} vehicle side"], c
