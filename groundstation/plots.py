@@ -80,7 +80,7 @@ def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:
             [(series["role"][i], series.get("lead1", {}).get(i, 0), series.get("lead2", {}).get(i, 0)) for i in ms]
         )
         scheme = int(role[-1, 0])
-        if scheme == TRACK:
+        if scheme == TRACK or scheme not in ANGLES:  # the leader, or no role yet (stopped before its roles)
             continue
         changes = t[1:][np.any(role[1:] != role[:-1], axis=1)]
         followers.append((s, scheme, t, d, d + e, changes))

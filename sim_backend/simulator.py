@@ -41,6 +41,9 @@ MAX_DATAGRAMS_PER_PUMP = 256  # per socket: a flood cannot stall a step
 # A companion sends heartbeats at 1 Hz (also while it loads its kernels or
 # waits for its leaders): silent for 2.5 of them, it is gone.
 COMPANION_LIVENESS_S = 2.5
+# Lockstep repeats a step's states after this long at the earliest (then
+# twice as long each time) while a live companion's command is missing.
+REPEAT_MIN_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -152,7 +155,8 @@ class Simulator:
         for v in self.vehicles:
             v.telemetry(self.t, clock)
         start = time.monotonic()
-        next_repeat = start + self.options.lockstep_timeout_s
+        repeat_every = max(self.options.lockstep_timeout_s, REPEAT_MIN_S)
+        next_repeat = start + repeat_every
         self._pump(0.0)
         waiting = [v for v in self.vehicles if v.awaiting(t_us)]
         while waiting:
@@ -169,13 +173,16 @@ class Simulator:
             waiting = [v for v in waiting if v not in late]
             if not waiting:
                 break
-            if now >= next_repeat:
-                # Still waiting: a datagram may have been lost (the state, a
-                # command, or a leader's state a follower waits for). Every
-                # vehicle's state of this step goes out again; a companion
-                # that solved it already answers with the same command and
-                # publishes its state again, so nothing numeric changes.
-                next_repeat = now + self.options.lockstep_timeout_s
+            if now >= next_repeat and any(now - v.companion_heard < COMPANION_LIVENESS_S for v in waiting):
+                # Still waiting for a live companion: a datagram may have been
+                # lost (the state, a command, or a leader's state a follower
+                # waits for). Every vehicle's state of this step goes out
+                # again; a companion that solved it already answers with the
+                # same command and publishes its state again, so nothing
+                # numeric changes. Backing off keeps a stalled client's
+                # socket from filling with repeats.
+                repeat_every *= 2.0
+                next_repeat = now + repeat_every
                 for v in self.vehicles:
                     v.repeat_state()
             self._pump(0.05)
