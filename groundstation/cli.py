@@ -129,7 +129,13 @@ def main(argv: list[str] | None = None) -> int:
         return _main(argv)
     except KeyboardInterrupt:  # Ctrl-C before the process's own handlers are in place
         print("heliform-gcs: interrupted", file=sys.stderr)
-        return 130
+        sys.stdout.flush()
+        sys.stderr.flush()
+        # At once: an interrupt that landed inside numba's compiler (the
+        # start-up compiles the kernels) can surface again during the
+        # interpreter's shutdown and end the process by SIGINT instead of
+        # with 130. Nothing has started that would need a cleanup.
+        os._exit(130)
 
 
 def _main(argv: list[str] | None = None) -> int:
