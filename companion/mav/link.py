@@ -151,8 +151,9 @@ class Link:
         (no peer yet, disconnected, buffer full): counted, never raised."""
         raise NotImplementedError
 
-    def receive(self) -> list[tuple[bytes, object]]:
-        """Everything readable now, as (bytes, sender) pairs."""
+    def receive(self, limit: int = 256) -> list[tuple[bytes, object]]:
+        """What is readable now, as (bytes, sender) pairs: at most ``limit``
+        reads, so a flood cannot stall a step (the rest waits in the socket)."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -191,9 +192,9 @@ class UdpLink(Link):
         self.counters["tx_bytes"] += len(data)
         return True
 
-    def receive(self) -> list[tuple[bytes, object]]:
+    def receive(self, limit: int = 256) -> list[tuple[bytes, object]]:
         out = []
-        while True:
+        while len(out) < limit:
             try:
                 data, sender = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
@@ -204,6 +205,7 @@ class UdpLink(Link):
             if self.address.mode == "in":
                 self.peer = sender
             out.append((data, sender))
+        return out
 
     def close(self) -> None:
         self.sock.close()
@@ -336,10 +338,10 @@ class TcpLink(_StreamLink):
             self._drop()
             return None
 
-    def receive(self) -> list[tuple[bytes, object]]:
+    def receive(self, limit: int = 256) -> list[tuple[bytes, object]]:
         self._reconnect()
         out = []
-        while self.sock is not None:
+        while self.sock is not None and len(out) < limit:
             try:
                 data = self.sock.recv(65536)
             except (BlockingIOError, InterruptedError):
@@ -388,7 +390,7 @@ class SerialLink(_StreamLink):
         except (OSError, self._serial_error):
             return None
 
-    def receive(self) -> list[tuple[bytes, object]]:
+    def receive(self, limit: int = 256) -> list[tuple[bytes, object]]:
         try:
             data = self.port.read(self.port.in_waiting or 1)
         except (OSError, self._serial_error):

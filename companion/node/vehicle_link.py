@@ -52,7 +52,7 @@ class VehicleLink:
     def drain(self, now: float) -> bool:
         """Everything waiting on the link; True if a new state came."""
         new = False
-        for data, addr in self.link.receive()[:MAX_DATAGRAMS_PER_PUMP]:
+        for data, addr in self.link.receive(MAX_DATAGRAMS_PER_PUMP):
             new |= self.receive(data, addr, now)
         return new
 

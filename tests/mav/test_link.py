@@ -219,3 +219,19 @@ def test_serial_link_over_a_pseudo_terminal():
     finally:
         link.close()
         os.close(fc)
+
+
+def test_a_flood_is_read_in_bounded_batches():
+    """At most ``limit`` datagrams per call: a flood cannot stall a step; the
+    rest waits in the socket for the next call, none lost."""
+    server = open_link(parse_address("udpin:127.0.0.1:0"))
+    client = open_link(parse_address(f"udpout:127.0.0.1:{server.sock.getsockname()[1]}"))
+    for k in range(300):
+        client.send(k.to_bytes(2, "little"))
+    time.sleep(0.2)
+    first = server.receive(256)
+    rest = server.receive(256)
+    assert len(first) == 256 and len(rest) == 44
+    assert [int.from_bytes(d, "little") for d, _ in first + rest] == list(range(300))
+    server.close()
+    client.close()
