@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.mav.actuators import controls_to_input, input_to_controls
 from companion.mav.codec import REJECTIONS, Codec, mav
 from companion.mav.link import Address
@@ -66,9 +67,15 @@ MSG_IDS = {
     "GLOBAL_POSITION_INT": mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
     "ACTUATOR_CONTROL_TARGET": mav.MAVLINK_MSG_ID_ACTUATOR_CONTROL_TARGET,
     "ODOMETRY": mav.MAVLINK_MSG_ID_ODOMETRY,
+    "GPS_GLOBAL_ORIGIN": mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+    "HOME_POSITION": mav.MAVLINK_MSG_ID_HOME_POSITION,
     "AUTOPILOT_VERSION": mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
 }
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
+# A real fleet's vehicles also say where their EKF origin and home are (1 Hz,
+# and at once after a change): ArduPilot and PX4 both send GPS_GLOBAL_ORIGIN
+# and HOME_POSITION when they are set.
+FLEET_RATES = {"GPS_GLOBAL_ORIGIN": 1.0, "HOME_POSITION": 1.0}
 EARTH_RADIUS_M = 6_378_137.0
 _REPORTED: set[str] = set()
 
@@ -152,8 +159,14 @@ class SimVehicle:
         self.outs = list(outs)
         self._out_addrs = {a.sockaddr for a in outs}
         self.peers: dict[tuple[str, int], float] = {}
-        self.peer_streams = Streams(dict(PEER_RATES))
-        self.out_streams = Streams(dict(OUT_RATES))
+        fleet = FLEET_RATES if world.fleet is not None else {}
+        self.peer_streams = Streams({**PEER_RATES, **fleet})
+        self.out_streams = Streams({**OUT_RATES, **fleet})
+        # What the adapter last announced of the vehicle's sensors (a reboot,
+        # a new origin), and the stamp of the state it sent last [µs].
+        self._versions = (0, 0)
+        self.state_stamp_us = -1
+        self._origin_frame: tuple[int, LocalFrame] | None = None
         self.counters: Counter[str] = Counter()
         self.command_stamp_us = -1
         self.companion_heard = -math.inf  # wall time of the last frame from this vehicle's companion
@@ -197,10 +210,28 @@ class SimVehicle:
     def applied(self) -> np.ndarray:
         return self.autopilot.applied
 
+    @property
+    def reading(self):
+        """The autopilot's report now (``sensors.Reading``), or None in an ideal fleet."""
+        sensors = self.world.sensors
+        return sensors.readings[self.index] if sensors is not None else None
+
+    def boot_us(self, t: float) -> int:
+        """The autopilot's board clock at simulated time t [µs] (the world's clock in an ideal fleet)."""
+        sensors = self.world.sensors
+        return sensors.boot_us(self.index, t) if sensors is not None else round(t * 1e6)
+
     def awaiting(self, t_us: int) -> bool:
-        """Lockstep: does this vehicle still wait for its command of step t?"""
+        """Lockstep: does this vehicle still wait for its command of step t?
+        In a real fleet: for the command answering the state it sent last
+        (stamped on its own board clock), unless it is rebooting."""
         ap = self.autopilot
-        return ap.armed and ap.mode == OFFBOARD and self.command_stamp_us < t_us
+        if not (ap.armed and ap.mode == OFFBOARD):
+            return False
+        r = self.reading
+        if r is None:
+            return self.command_stamp_us < t_us
+        return r.online and self.command_stamp_us < self.state_stamp_us
 
     # ------------------------------------------------------------ input
 
@@ -246,7 +277,7 @@ class SimVehicle:
                 self._param_set(msg, addr)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
-                self.send_to(mav.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1), addr)
+                self.send_to(mav.MAVLink_timesync_message(self.boot_us(self.t) * 1000, msg.ts1), addr)
         elif kind == "MISSION_REQUEST_LIST":
             if self._for_me(msg):
                 self.send_to(
@@ -277,7 +308,7 @@ class SimVehicle:
         if any(abs(c) > ABSURD_CONTROL for c in controls[:4]):
             self.counters["rejected_absurd"] += 1  # no controller means ten times full scale
             return
-        if msg.time_usec > (self.t + MAX_STAMP_AHEAD_S) * 1e6:
+        if msg.time_usec > self.boot_us(self.t) + MAX_STAMP_AHEAD_S * 1e6:
             self.counters["rejected_stamp"] += 1  # would satisfy the lockstep wait for steps to come
             return
         if msg.time_usec < self.command_stamp_us:
@@ -416,16 +447,31 @@ class SimVehicle:
         ``stream_clock`` (default t; wall time while the start gate holds t),
         and the queued STATUSTEXTs."""
         clock = t if stream_clock is None else stream_clock
-        self._x_list = self.x.tolist()
+        r = self.reading
+        announce = b""
+        if r is not None:
+            if not r.online:
+                return  # rebooting: silent
+            self.state_stamp_us = (r.boot_us // 1000) * 1000
+            versions = (r.origin_version, r.boot_version)
+            if versions != self._versions:
+                if versions[1] != self._versions[1]:
+                    self.command_stamp_us = -1  # a new boot clock: stamps start again
+                self._versions = versions
+                # At once, before the state they change the meaning of.
+                announce = b"".join(self._frame(n) for n in ("SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "HOME_POSITION"))
+            self._x_list = r.x.tolist()
+        else:
+            self._x_list = self.x.tolist()
         for addr in [a for a, heard in self.peers.items() if t - heard > PEER_TIMEOUT_S]:
             del self.peers[addr]
         built: dict[str, bytes] = {}
         peers = list(self.peers)
         for streams, dests in ((self.peer_streams, peers), (self.out_streams, [a.sockaddr for a in self.outs])):
             due = streams.take_due(clock)
-            if not dests or not due:
+            if not dests or (not due and not announce):
                 continue
-            frames = []
+            frames = [announce] if announce else []
             for name in due:
                 data = built.get(name)
                 if data is None:
@@ -468,7 +514,8 @@ class SimVehicle:
         """The encoded stream message; the two sent at the control rate take
         the fast path (byte-identical to pymavlink's, tested)."""
         if name == "ATTITUDE" or name == "LOCAL_POSITION_NED":
-            ms = round(self.t * 1000.0)
+            r = self.reading
+            ms = round(self.t * 1000.0) if r is None else r.boot_us // 1000
             x = self._x_list
             if name == "ATTITUDE":
                 return self.codec.encode_scalars(mav.MAVLink_attitude_message, ms, *x[6:12])
@@ -476,9 +523,15 @@ class SimVehicle:
         return self.codec.encode(self._build(name))
 
     def _build(self, name: str):
-        x = self.x
-        ms = round(self.t * 1000.0)
-        us = round(self.t * 1e6)
+        r = self.reading
+        if r is None:
+            x = self.x
+            ms = round(self.t * 1000.0)
+            us = round(self.t * 1e6)
+        else:
+            x = r.x
+            us = (r.boot_us // 1000) * 1000
+            ms = us // 1000
         if name == "HEARTBEAT":
             base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             if self.armed:
@@ -502,6 +555,32 @@ class SimVehicle:
             return mav.MAVLink_attitude_quaternion_message(ms, *q, x[9], x[10], x[11], [0.0] * 4)
         if name == "ODOMETRY":
             return state_to_odometry(x, us)
+        if name == "GLOBAL_POSITION_INT" and r is not None:
+            p = self._origin(r).to_geodetic(x[0:3])
+            home_alt = r.origin.alt_m
+            hdg = round(math.degrees(x[8]) % 360.0 * 100) % 36000
+            return mav.MAVLink_global_position_int_message(
+                ms,
+                round(p.lat_deg * 1e7),
+                round(p.lon_deg * 1e7),
+                round(p.alt_m * 1000),
+                round((p.alt_m - home_alt) * 1000),
+                _i16(x[3] * 100),
+                _i16(x[4] * 100),
+                _i16(x[5] * 100),
+                hdg,
+            )
+        if name in ("GPS_GLOBAL_ORIGIN", "HOME_POSITION"):
+            o = r.origin if r is not None else GeoPoint(*self.options.home)
+            if r is None:
+                unix = self.options.wall_epoch_us + us
+            else:
+                unix = self.world.sensors.system_time(self.index, self.t)[0]
+            lat, lon, alt = round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1000)
+            if name == "GPS_GLOBAL_ORIGIN":
+                return mav.MAVLink_gps_global_origin_message(lat, lon, alt, unix)
+            q = [1.0, 0.0, 0.0, 0.0]
+            return mav.MAVLink_home_position_message(lat, lon, alt, 0.0, 0.0, 0.0, q, 0.0, 0.0, 0.0, unix)
         if name == "GLOBAL_POSITION_INT":
             lat0, lon0, alt0 = self.options.home
             lat = lat0 + math.degrees(x[0] / EARTH_RADIUS_M)
@@ -531,6 +610,9 @@ class SimVehicle:
             return mav.MAVLink_sys_status_message(
                 present, present, present, 100, 16800, -1, -1, drop, min(errors, 65535), 0, 0, 0, 0
             )
+        if name == "SYSTEM_TIME" and r is not None:
+            unix_us, boot_ms = self.world.sensors.system_time(self.index, self.t)
+            return mav.MAVLink_system_time_message(unix_us, boot_ms)
         if name == "SYSTEM_TIME":
             return mav.MAVLink_system_time_message(self.options.wall_epoch_us + us, ms)
         if name == "ACTUATOR_CONTROL_TARGET":
@@ -542,6 +624,11 @@ class SimVehicle:
                 caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid
             )
         raise KeyError(name)
+
+    def _origin(self, r) -> LocalFrame:
+        if self._origin_frame is None or self._origin_frame[0] != r.origin_version:
+            self._origin_frame = (r.origin_version, LocalFrame(r.origin))
+        return self._origin_frame[1]
 
 
 def _i16(v: float) -> int:

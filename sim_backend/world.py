@@ -41,12 +41,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.config.fleet import FleetSpec
 from companion.config.scenario import GustSpec, Scenario, TurbulenceSpec
 from companion.core.params import HeliParams
 from companion.core.state import NX
 from companion.mav.protocol import HOVER_HOLD, LAND, OFFBOARD, STANDBY
 from sim_backend.hoverhold import HoverHold
 from sim_backend.plant import step_into
+from sim_backend.sensors import Sensors
 from sim_backend.wind import Wind
 
 NU = 4  # rotor inputs per helicopter
@@ -235,6 +237,9 @@ class World:
         failsafe_timeout_s: float = 0.3,
         max_plant_step_s: float = 0.002,
         seed: int = 0,
+        fleet: FleetSpec | None = None,
+        sysids: Sequence[int] | None = None,
+        home: tuple[float, float, float] = (53.5232, -113.5263, 668.0),
     ) -> None:
         if not airframes:
             raise ValueError("a world needs at least one airframe")
@@ -250,6 +255,12 @@ class World:
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_plant_step_s = float(max_plant_step_s)
         self.seed = seed
+        # The fleet's clocks, origins and sensors (``sensors.py``); None or
+        # an ideal fleet: the telemetry is the truth on the world's clock.
+        self.fleet = fleet if fleet is not None and fleet.realism else None
+        self.sysids = tuple(sysids) if sysids is not None else tuple(range(1, self.n + 1))
+        self.home = home
+        self.sensors: Sensors | None = None
         self._k = np.empty((6, NX))
         self._substeps: dict[float, int] = {}
         self.reset(seed)
@@ -288,6 +299,9 @@ class World:
             failsafe_timeout_s=failsafe_timeout_s,
             max_plant_step_s=max_plant_step_s,
             seed=scenario.seed if seed is None else seed,
+            fleet=scenario.fleet,
+            sysids=sysids,
+            home=scenario.home,
         )
 
     # ------------------------------------------------------------ contract
@@ -321,6 +335,11 @@ class World:
         self.t = 0.0
         self.steps = 0
         self._t_base, self._k_since, self._dt = 0.0, 0, None
+        if self.fleet is not None:
+            # Its own stream of the seed: the sensors' draws change neither
+            # the parameters nor the wind of a seed.
+            sensor_rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(2,)))
+            self.sensors = Sensors(self.fleet, self.sysids, self.home, self._x, sensor_rng)
         return self._x.copy()
 
     def step(self, commands: np.ndarray | None, dt: float) -> np.ndarray:
@@ -354,6 +373,8 @@ class World:
         self._k_since += 1
         self.steps += 1
         self.t = self._t_base + self._k_since * dt
+        if self.sensors is not None:
+            self.sensors.sample(self.t, self._x)
         return self._x.copy()
 
     # ------------------------------------------------------------ state
@@ -373,7 +394,10 @@ class World:
     # ------------------------------------------------------------ requests (at the world's time)
 
     def command(self, i: int, u: np.ndarray) -> None:
-        """Helicopter i's companion command arrives now (finite, ``(4,)``)."""
+        """Helicopter i's companion command arrives now (finite, ``(4,)``);
+        an autopilot that is rebooting hears none."""
+        if self.sensors is not None and not self.sensors.online(i):
+            return
         self.autopilots[i].receive(np.array(u, dtype=float), self.t)
 
     def arm(self, i: int) -> str | None:

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from companion.config.fleet import IDEAL, FleetSpec, parse_fleet
 from companion.config.loader import CONFIG_DIR, ConfigError, Section, finite_float, load_heli_params, load_yaml
 from companion.core.design import ControllerConfig
 from companion.core.dynamics import hover_trim
@@ -89,6 +90,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     formation: Any = None  # mapping or file name, validated by the ground station
     ground_down_m: float = 0.0
+    fleet: FleetSpec = IDEAL  # clocks, origins, sensors, faults (companion/config/fleet.py)
 
     @property
     def sysids(self) -> tuple[int, ...]:
@@ -276,6 +278,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         # contents are validated there, against the vehicles.
         fp = Path(formation)
         _referenced_file(top, "formation", fp if fp.is_absolute() or fp.exists() else file.parent / fp)
+    fleet = parse_fleet(top.raw("fleet", None), str(file), seen)
     top.done()
     return Scenario(
         name=name,
@@ -296,6 +299,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         controller=controller,
         formation=formation,
         ground_down_m=ground,
+        fleet=fleet,
     )
 
 

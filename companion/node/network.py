@@ -47,6 +47,7 @@ class FormationNetwork:
         self.peers: dict[int, LeaderData] = {}  # the last state of every peer heard, by system id
         self.peer_heard: dict[int, float] = {}  # wall time of any valid frame from a peer companion
         self.peer_addr: dict[int, tuple[str, int]] = {}  # companions heard, by system id
+        self.peer_cstate: dict[int, int] = {}  # each peer companion's state, from its heartbeat
         self.known: set[int] = set()  # system ids heard publishing a state
         self.gcs_addrs: dict[tuple[str, int], float] = {}  # ground stations heard, until silent GCS_TIMEOUT_S
         self.gcs_network: set[tuple[str, int]] = set()  # addresses that turned out to be ground stations
@@ -190,6 +191,8 @@ class FormationNetwork:
                     out.append((m, addr))  # a readiness probe may be broadcast
             elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
                 self.ground_station(addr, now)
+            elif kind == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
+                self.peer_cstate[src] = m.custom_mode
         return out
 
     def ground_station(self, addr: tuple[str, int], now: float) -> None:

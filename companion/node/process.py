@@ -38,6 +38,7 @@ from companion.mav.protocol import (
     REASONS,
     ROLE_COMMAND,
     STATE_NAMES,
+    VEHICLE_LOST,
     Role,
     RoleError,
     ack,
@@ -114,7 +115,10 @@ class Companion:
         self.params = sc.params
         self.period = 1.0 / sc.control_rate_hz
         self.codec = Codec(o.sysid, COMPANION_COMPID, o.signing)
-        self.vehicle = VehicleLink(vehicle_link, o.sysid, self.codec)
+        fleet = sc.fleet
+        self.vehicle = VehicleLink(
+            vehicle_link, o.sysid, self.codec, fleet.companion, sc.home, fleet.epoch_unix_s, self.period
+        )
         self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period)
         path = VirtualLeader(sc.path) if sc.path is not None else None
         known = set(o.known_sysids or sc.sysids)
@@ -129,6 +133,12 @@ class Companion:
         self._sel.register(self._vehicle_fd, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
+        # Lockstep's wait for leaders (``_leader_current``): what each leader
+        # had published at our previous step, and how far two vehicles'
+        # stamps of one step may differ (0: one clock for all).
+        self._prev_state_us: int | None = None
+        self._leader_seen: dict[int, dict[int, int]] = {}
+        self._skew_us = round(0.5 * self.period * 1e6) if fleet.realism else 0
         self._next_heartbeat = 0.0
         self._reports = ReportClock(o.status_hz)
 
@@ -147,13 +157,13 @@ class Companion:
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
                 break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
-                self.net.publish(self.vehicle.x, round(self.vehicle.t * 1e6), time.monotonic())
+                self.net.publish(self.vehicle.x, self.vehicle.t_us, time.monotonic())
                 self._control()
             elif self.vehicle.repeated and self.vehicle.repeat_command():
                 # The simulator repeats a step it still waits for (lockstep, a
                 # datagram lost): the same command again, and our state again
                 # for followers that may have lost it. Nothing is solved twice.
-                self.net.publish(self.vehicle.x, round(self.vehicle.t * 1e6), time.monotonic())
+                self.net.publish(self.vehicle.x, self.vehicle.t_us, time.monotonic())
             elif self._unsolved() and self._leaders_fresh():
                 # The clock stands still (a lockstep start gate) and this step's
                 # leader data has now come, or its first role: solve it now.
@@ -212,12 +222,23 @@ class Companion:
         """Lockstep: each leader's state of this step, for as long as that leader
         is alive (heard within ``lockstep_wait_s``). A wall-clock bound on the
         wait would let a slow start change the numbers; liveness does not."""
-        role, t_us, net = self.sup.role, self.vehicle.last_ms * 1000, self.net
+        role, t_us, net = self.sup.role, self.vehicle.t_us, self.net
         if role.scheme == TRACK:
             return
+        seen = self._leader_seen.get(self._prev_state_us, {}) if self._prev_state_us is not None else {}
+        self._prev_state_us = t_us
         while not self._stop:
-            missing = [s for s in role.leaders if s not in net.peers or net.peers[s].t_us < t_us]
+            missing = [s for s in role.leaders if not self._leader_current(s, t_us, seen)]
             if not missing:
+                self._leader_seen = {t_us: {s: net.peers[s].t_us for s in role.leaders if s in net.peers}}
+                return
+            if self._skew_us and any(net.peer_cstate.get(s) == VEHICLE_LOST for s in missing):
+                # A real fleet's leader with no vehicle state to publish (its
+                # autopilot silent, e.g. rebooting): its data ages and the hold
+                # decides. (An ideal fleet's lockstep waits on liveness alone,
+                # as a lost datagram there must not change a bit.)
+                self.sup.counters["lockstep_leader_lost"] += 1
+                self._leader_seen = {t_us: {s: net.peers[s].t_us for s in role.leaders if s in net.peers}}
                 return
             now = time.monotonic()
             if not all(net.alive(s, now, self.o.lockstep_wait_s) for s in missing):
@@ -226,6 +247,22 @@ class Companion:
             net.subscribe(self.sup.wanted_leaders(), now)  # the first step: the stream may not be asked for yet
             self._heartbeat(now)  # alive to those who wait for us in turn
             self._pump(0.05, network_only=True)
+
+    def _leader_current(self, s: int, t_us: int, seen: dict[int, int]) -> bool:
+        """Lockstep: has leader s published its state of this step? Each leader
+        publishes one state a step. On the group clock two vehicles' states
+        of one step differ by their sampling and clock errors, so: newer than
+        the one seen at our previous step, if we saw one then; else not
+        older than ours by half a period. A leader two and a half periods
+        behind has no state of this step to come (it is not waited for)."""
+        d = self.net.peers.get(s)
+        if d is None:
+            return False
+        if self._skew_us and d.t_us < t_us - 5 * self._skew_us:
+            return True
+        if s in seen:
+            return d.t_us > seen[s]
+        return d.t_us >= t_us - self._skew_us
 
     def _pump(self, timeout: float, network_only: bool = False) -> bool:
         """Handle what arrives within ``timeout``; True if a new own state came."""

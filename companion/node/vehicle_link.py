@@ -2,10 +2,26 @@
 
 The link is handed in (``companion.mav.link.open_link``: UDP, TCP or a
 serial device). Datagrams are decoded one by one; TCP and serial bytes go
-through a stream decoder that reassembles frames. A new state is a pair
-ATTITUDE + LOCAL_POSITION_NED with the same ``time_boot_ms``, later than
-the last one: the vehicle's clock is the companion's time (simulated time
-in lockstep).
+through a stream decoder that reassembles frames.
+
+The state is built from the autopilot's ordinary telemetry at its own rates
+and stamps: the latest attitude (ATTITUDE, ATTITUDE_QUATERNION or
+ODOMETRY) and the latest position and velocity (LOCAL_POSITION_NED,
+ODOMETRY, or GLOBAL_POSITION_INT). A new attitude stamp is a new control
+instant; the position is brought to it along its velocity. Where the
+autopilot stamps both with the same ``time_boot_ms`` (heliform's SITL does)
+the pair is waited for, so nothing is extrapolated. On connect the streams
+the state needs are asked for with SET_MESSAGE_INTERVAL.
+
+In a real fleet (``CompanionFrame``: clock ``gps``, frame ``group``) the
+state is then brought to the group's frame and time: the position from the
+vehicle's EKF origin (GPS_GLOBAL_ORIGIN) or from its global position to the
+group frame at the scenario's home (``companion.core.geodesy``), the stamp
+from the board's clock to GPS time (``groupclock.GpsClock``, from
+SYSTEM_TIME), and through the state filter (``estimator``). A reboot
+(``time_boot_ms`` going back) is a new clock and a new origin, never a lost
+vehicle. With clock ``boot`` and frame ``local`` (an ideal fleet) the state is
+the telemetry as it comes: the vehicle's clock is the companion's time.
 """
 
 from __future__ import annotations
@@ -15,19 +31,38 @@ from collections import Counter
 
 import numpy as np
 
+from companion.config.fleet import IDEAL, CompanionFrame
+from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.core.params import HeliParams
 from companion.mav.actuators import input_to_controls
 from companion.mav.codec import Codec, StreamDecoder, mav
 from companion.mav.link import Link
+from companion.mav.protocol import odometry_to_state
+from companion.node.estimator import StateFilter
+from companion.node.groupclock import REBOOT_BACK_MS, GpsClock
 
 MAX_DATAGRAMS_PER_PUMP = 256
+MAX_EXTRAPOLATION_S = 0.5  # a position older than this at the control instant is no position
+ATTITUDE_KINDS = ("ATTITUDE", "ATTITUDE_QUATERNION", "ODOMETRY")
+POSITION_KINDS = ("LOCAL_POSITION_NED", "ODOMETRY")
 
 
 class VehicleLink:
-    """The vehicle's last state ``x`` at its time ``t`` [s], its mode and
+    """The vehicle's last state ``x`` at its time ``t`` [s] (``t_us`` [µs]:
+    the group clock's, or the vehicle's own in an ideal fleet), the board
+    stamp of that state ``last_ms`` (commands answer it), its mode and
     arming, and the wall time its telemetry was last heard (``link_wall``)."""
 
-    def __init__(self, link: Link, sysid: int, codec: Codec) -> None:
+    def __init__(
+        self,
+        link: Link,
+        sysid: int,
+        codec: Codec,
+        frame: CompanionFrame = IDEAL.companion,
+        home: tuple[float, float, float] | None = None,
+        epoch_unix_s: float = 0.0,
+        period_s: float = 0.01,
+    ) -> None:
         self.link = link
         # udpout: only the vehicle's own address is the vehicle; a bound
         # udpin, TCP or serial link hears only its autopilot anyway.
@@ -38,6 +73,7 @@ class VehicleLink:
         self.counters: Counter[str] = Counter()
         self.x: np.ndarray | None = None
         self.t = 0.0
+        self.t_us = 0
         self.last_ms = -1
         self.received = -math.inf  # wall time the last new state was complete
         self.link_wall = -math.inf
@@ -45,7 +81,24 @@ class VehicleLink:
         self.armed = False
         self.repeated = False  # the current state came again (lockstep: a datagram may be lost)
         self._last_command = None  # (stamp_ms, controls) of the last actuator command
-        self._pending: dict[int, list] = {}
+        self.period = period_s
+        self.config = frame
+        self.group_frame = frame.frame == "group"
+        self.gps_clock = frame.clock == "gps"
+        self.group = LocalFrame(GeoPoint(*home)) if self.group_frame and home is not None else None
+        if self.group_frame and self.group is None:
+            raise ValueError("a group frame needs the group's home")
+        self.clock = GpsClock(round(epoch_unix_s * 1e6))
+        self.filter = StateFilter(frame.position_gain, frame.velocity_gain) if frame.filtered else None
+        self.origin: GeoPoint | None = None  # the vehicle's EKF origin (GPS_GLOBAL_ORIGIN)
+        self._to_group: tuple[np.ndarray, np.ndarray] | None = None  # EKF NED -> group NED (rotation, shift)
+        self._att: tuple[int, np.ndarray] | None = None  # (boot ms, [roll, pitch, yaw, p, q, r])
+        self._pos: tuple[int, np.ndarray, bool] | None = None  # (boot ms, [N, E, D, vN, vE, vD], group frame?)
+        self._glob: tuple[int, np.ndarray] | None = None  # (boot ms, group NED position and velocity)
+        self._paired = True  # the autopilot stamps attitude and position alike (wait for the pair)
+        self._waiting_ms = -1  # an attitude stamp whose position is waited for
+        self.requested = False
+        self.reboots = 0
 
     # ------------------------------------------------------------ in
 
@@ -61,62 +114,184 @@ class VehicleLink:
         if self.addr is not None and addr != self.addr:  # the vehicle socket hears its vehicle only
             self.counters["rejected_not_vehicle"] += 1
             return False
-        new = False
         msgs = self._stream.feed(data) if self._stream is not None else self.codec.decode(data)
+        new = False
         for m in msgs:
             if m.get_srcSystem() != self.sysid:
                 continue
             kind = m.get_type()
-            if kind in ("ATTITUDE", "LOCAL_POSITION_NED"):
+            if kind in ATTITUDE_KINDS or kind in POSITION_KINDS:
                 # The link is alive even when the simulated clock stands still
                 # (a lockstep start gate repeats t = 0): only a new time is a new state.
                 self.link_wall = now
-                new |= self._part(m, kind, now)
+                self._telemetry(m, kind)
+                # A pair completes on its second half: the state is formed
+                # there, as the messages come (one per pair, in order).
+                new |= self._form(now)
+            elif kind == "SYSTEM_TIME":
+                if self.clock.system_time(m.time_unix_usec, m.time_boot_ms) and self.gps_clock:
+                    self._rebooted()
+                    self.clock.system_time(m.time_unix_usec, m.time_boot_ms)
+            elif kind == "GPS_GLOBAL_ORIGIN":
+                self._set_origin(GeoPoint(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3))
+            elif kind == "GLOBAL_POSITION_INT":
+                self._global(m)
             elif kind == "HEARTBEAT":
                 self.mode = m.custom_mode
                 self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                if not self.requested:
+                    self.request_streams()
             elif kind == "STATUSTEXT":
                 self.counters["vehicle_texts"] += 1
         return new
 
-    def _part(self, m, kind: str, now: float) -> bool:
+    def _telemetry(self, m, kind: str) -> None:
+        if kind == "ODOMETRY":
+            x = odometry_to_state(m)
+            if x is None:
+                self.counters["rejected_state"] += 1
+                return
+            ms = int(m.time_usec) // 1000
+            self._note_stamp(ms)
+            self._att = (ms, x[6:12].copy())
+            self._pos = (ms, x[0:6].copy(), False)
+            return
         ms = m.time_boot_ms
-        if ms <= self.last_ms:
-            if ms == self.last_ms and kind == "LOCAL_POSITION_NED":
+        self._note_stamp(ms)
+        if kind == "LOCAL_POSITION_NED":
+            if ms == self.last_ms:
                 self.repeated = True  # the simulator repeats a step it still waits for
+            self._pos = (ms, np.array([m.x, m.y, m.z, m.vx, m.vy, m.vz], dtype=float), False)
+            if self._att is not None and self._att[0] == ms:
+                self._paired = True
+        elif kind == "ATTITUDE":
+            self._att = (ms, np.array([m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
+        else:  # ATTITUDE_QUATERNION
+            w, a, b, c = m.q1, m.q2, m.q3, m.q4
+            roll = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
+            pitch = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
+            yaw = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+            self._att = (ms, np.array([roll, pitch, yaw, m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
+
+    def _note_stamp(self, ms: int) -> None:
+        """A stamp far behind the last state's: the autopilot rebooted."""
+        if self.last_ms >= 0 and ms + REBOOT_BACK_MS < self.last_ms:
+            self._rebooted()
+
+    def _rebooted(self) -> None:
+        self.reboots += 1
+        self.counters["vehicle_reboots"] += 1
+        self.last_ms = -1
+        self._att = self._pos = self._glob = None
+        self._waiting_ms = -1
+        self._last_command = None
+        if self.gps_clock:
+            self.clock.rebooted()
+        # A new boot, a new first fix: the old origin no longer holds, and
+        # the streams asked for are the firmware's defaults again.
+        if self.group_frame:
+            self._to_group = None
+            self.origin = None
+        self.request_streams()
+
+    def _set_origin(self, origin: GeoPoint) -> None:
+        if origin == self.origin or self.group is None:
+            return
+        if self.origin is not None:
+            self.counters["origin_changes"] += 1
+        self.origin = origin
+        frame = LocalFrame(origin)
+        self._to_group = (self.group._rot @ frame._rot.T, self.group._rot @ (frame._r0 - self.group._r0))
+
+    def _global(self, m) -> None:
+        if self.group is None:
+            return
+        ms = m.time_boot_ms
+        self._note_stamp(ms)
+        p = self.group.to_ned(GeoPoint(m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3))
+        self._glob = (ms, np.concatenate([p, np.array([m.vx, m.vy, m.vz], dtype=float) * 0.01]))
+
+    def _position(self, at_ms: int) -> np.ndarray | None:
+        """Position and velocity at board time ``at_ms`` in the state's frame, or None."""
+        if self.group_frame:
+            if self._pos is not None and self._to_group is not None:
+                ms, pv, _ = self._pos
+                rot, shift = self._to_group
+                pv = np.concatenate([rot @ pv[0:3] + shift, rot @ pv[3:6]])
+            elif self._glob is not None:
+                ms, pv = self._glob  # GLOBAL_POSITION_INT: cm/s, 1e-7 deg (~1 cm)
+                self.counters["states_from_global"] += 1
+            else:
+                self.counters["no_frame"] += 1
+                return None
+        else:
+            if self._pos is None:
+                return None
+            ms, pv, _ = self._pos
+        if ms != at_ms:
+            dt = (at_ms - ms) * 1e-3
+            if abs(dt) > MAX_EXTRAPOLATION_S:
+                return None
+            pv = pv.copy()
+            pv[0:3] += pv[3:6] * dt
+        return pv
+
+    def _form(self, now: float) -> bool:
+        """A new state at the latest attitude's stamp, if it is new and a position is there."""
+        if self._att is None:
             return False
-        slot = self._pending.setdefault(ms, [None, None])
-        slot[0 if kind == "LOCAL_POSITION_NED" else 1] = m
-        if slot[0] is None or slot[1] is None:
+        ms, att = self._att
+        if ms <= self.last_ms:
             return False
-        lpn, att = slot
-        x = np.array(
-            [
-                lpn.x,
-                lpn.y,
-                lpn.z,
-                lpn.vx,
-                lpn.vy,
-                lpn.vz,
-                att.roll,
-                att.pitch,
-                att.yaw,
-                att.rollspeed,
-                att.pitchspeed,
-                att.yawspeed,
-            ],
-            dtype=float,
-        )
+        pos_ms = self._pos[0] if self._pos is not None else -1
+        if pos_ms < ms and self._paired:
+            if self._waiting_ms < 0 or self._waiting_ms == ms:
+                self._waiting_ms = ms  # its position comes next
+                return False
+            self._paired = False  # a newer attitude came first: the autopilot does not pair them
+        self._waiting_ms = -1
+        pv = self._position(ms)
+        if pv is None:
+            return False
+        if self.gps_clock:
+            t_us = self.clock.group_us(ms * 1000)
+            if t_us is None:
+                self.counters["no_clock"] += 1
+                return False
+            t = t_us * 1e-6
+        else:
+            t_us, t = ms * 1000, ms / 1000.0
+        x = np.concatenate([pv, att])
         if not np.all(np.isfinite(x)):
             self.counters["rejected_state"] += 1
-            del self._pending[ms]
             return False
+        if self.filter is not None:
+            x = self.filter.update(t, x)
         self.x = x
-        self.t = ms / 1000.0
+        self.t = t
+        self.t_us = t_us
         self.last_ms = ms
         self.received = now
-        self._pending = {k: v for k, v in self._pending.items() if k > ms}
         return True
+
+    def request_streams(self) -> None:
+        """SET_MESSAGE_INTERVAL for what the state needs: attitude and local
+        position at the control rate, and in a real fleet SYSTEM_TIME, the
+        global position and the EKF origin."""
+        self.requested = True
+        period_us = self.period * 1e6
+        wanted = [(mav.MAVLINK_MSG_ID_ATTITUDE, period_us), (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, period_us)]
+        if self.gps_clock:
+            wanted.append((mav.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6))
+        if self.group_frame:
+            wanted.append((mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 1e5))
+            wanted.append((mav.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, 1e6))
+        for msg_id, interval in wanted:
+            self.send(
+                mav.MAVLink_command_long_message(
+                    self.sysid, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, interval, 0, 0, 0, 0, 0
+                )
+            )
 
     def alive(self, now: float, timeout_s: float) -> bool:
         return now - self.link_wall <= timeout_s

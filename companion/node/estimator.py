@@ -1,0 +1,89 @@
+"""A small state filter between noisy navigation and the controller.
+
+The NMPC feeds position and velocity errors straight into the rotor
+commands; the autopilot's navigation output carries white noise on both
+(centimetres and centimetres per second with RTK, more with standalone
+GNSS). Per axis, in the group frame, a constant-gain filter (the steady
+state of a Kalman filter for a constant-velocity model):
+
+* position: predicted with the measured velocity, then corrected by a
+  fraction ``position_gain`` of the innovation. Predicting with the
+  velocity makes it unbiased for any constant velocity (no lag in
+  cruise); white position noise of standard deviation s comes out as
+  s * sqrt(g / (2 - g)) (g = 0.2: a third of it);
+* velocity: a first-order low-pass of gain ``velocity_gain`` per sample,
+  time constant dt (1 - g) / g (g = 0.3 at 100 Hz: 23 ms), which is the lag
+  it costs; white velocity noise comes out as s * sqrt(g / (2 - g)) (0.42).
+
+Attitude and body rates pass through: their lag would be paid in the
+attitude loop's stability margin, and their noise is small against the
+position terms (docs/fleet.md measures both).
+
+A position jump (a GPS glitch fused at once, a reboot's new origin not yet
+announced) larger than ``gate_m`` is held off for ``gate_s``: the filter
+coasts on its prediction; a jump that persists is then accepted at once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class StateFilter:
+    """Constant-gain filter of the 12-state's position and velocity (NED, group frame)."""
+
+    def __init__(self, position_gain: float, velocity_gain: float, gate_m: float = 3.0, gate_s: float = 0.5) -> None:
+        if not (0 < position_gain <= 1 and 0 < velocity_gain <= 1):
+            raise ValueError("filter gains must be in (0, 1]")
+        self.kp = position_gain
+        self.kv = velocity_gain
+        self.gate_m = gate_m
+        self.gate_s = gate_s
+        self.x: np.ndarray | None = None
+        self.t = 0.0
+        self.gated_since: float | None = None
+        self.gated = 0  # samples held off
+
+    def reset(self) -> None:
+        self.x = None
+        self.gated_since = None
+
+    def update(self, t: float, z: np.ndarray) -> np.ndarray:
+        """The filtered state at time t [s] from measurement z (12,)."""
+        if self.x is None or t <= self.t or t - self.t > 1.0:
+            self.x = np.array(z, dtype=float)
+            self.t = t
+            return self.x.copy()
+        dt = t - self.t
+        x = self.x
+        pred = x[0:3] + z[3:6] * dt
+        innov = z[0:3] - pred
+        if float(np.linalg.norm(innov)) > self.gate_m:
+            if self.gated_since is None:
+                self.gated_since = t
+            if t - self.gated_since < self.gate_s:
+                self.gated += 1
+                out = np.array(z, dtype=float)
+                out[0:3] = pred
+                out[3:6] = x[3:6]
+                self.x, self.t = out, t
+                return out.copy()
+            pred = z[0:3].copy()  # it persisted: the new position is the position
+            innov = np.zeros(3)
+            x[3:6] = z[3:6]
+        self.gated_since = None
+        out = np.array(z, dtype=float)
+        out[0:3] = pred + self.kp * innov
+        out[3:6] = x[3:6] + self.kv * (z[3:6] - x[3:6])
+        self.x, self.t = out, t
+        return out.copy()
+
+    @staticmethod
+    def noise_factor(gain: float) -> float:
+        """Output/input standard deviation for white input noise (first-order filter)."""
+        return math.sqrt(gain / (2.0 - gain))
+
+
+__all__ = ["StateFilter"]
