@@ -49,3 +49,13 @@ wind:
   gust: {start_s: 20, end_s: 30, force_n: [0.0, 1.0, 0.0], ramp_s: 1.0, targets: followers}
   # Light turbulence on everyone (chosen): 0.1 N standard deviation, 2 s correlation.
   turbulence: {std_n: 0.1, time_constant_s: 2.0, targets: all}
+
+# The fleet as it is (docs/fleet.md): every autopilot with its own board
+# clock (booted seconds to minutes apart, drifting tens of ppm) and its own
+# EKF origin (metres to tens of metres from home), RTK-class navigation
+# noise, attitude and rate noise, estimator latency and link delay; the
+# companions share their states on GPS time in the group frame at home,
+# through the state filter. `fleet: ideal` or `heliform-gcs fly --ideal`
+# restores one clock, one origin and perfect sensors.
+fleet:
+  nav: rtk

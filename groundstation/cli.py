@@ -44,6 +44,11 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="vehicle K listens on N+K, companion K on N+140+K (default: 14560, or a free block when that is taken)",
     )
+    fly.add_argument(
+        "--ideal",
+        action="store_true",
+        help="an ideal fleet: one clock, one origin, perfect sensors (the scenario with fleet: ideal)",
+    )
     add_signing_arguments(fly)
 
     def flight_args(p):
@@ -206,6 +211,10 @@ def _fly(args) -> int:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be > 0 (got {args.duration})")
     out = run_folder(args.out)
+    if args.ideal:
+        from companion.config.fleet import scenario_with_fleet
+
+        scenario = scenario_with_fleet(scenario, "ideal", out / "scenario.yaml")
     print(
         f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, "
         f"{'real time' if args.realtime else 'lockstep'}), logs in {out}",

@@ -164,7 +164,7 @@ class SimVehicle:
         self.out_streams = Streams({**OUT_RATES, **fleet})
         # What the adapter last announced of the vehicle's sensors (a reboot,
         # a new origin), and the stamp of the state it sent last [µs].
-        self._versions = (0, 0)
+        self._versions: tuple[int, int] | None = None  # None: nothing announced yet (the boot)
         self.state_stamp_us = -1
         self._origin_frame: tuple[int, LocalFrame] | None = None
         self.counters: Counter[str] = Counter()
@@ -455,7 +455,7 @@ class SimVehicle:
             self.state_stamp_us = (r.boot_us // 1000) * 1000
             versions = (r.origin_version, r.boot_version)
             if versions != self._versions:
-                if versions[1] != self._versions[1]:
+                if self._versions is not None and versions[1] != self._versions[1]:
                     self.command_stamp_us = -1  # a new boot clock: stamps start again
                 self._versions = versions
                 # At once, before the state they change the meaning of.

@@ -22,9 +22,12 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-from companion.config.loader import Section
+import yaml
+
+from companion.config.loader import Section, load_yaml
 
 
 @dataclass(frozen=True)
@@ -61,12 +64,14 @@ NAV_PRESETS = {
     # vertical 1.5 cm likewise. The autopilot's EKF fuses the receiver's
     # 0.05 m/s with the IMU; its output is taken as 0.03 m/s white.
     "rtk": NavNoise("rtk", (0.005, 0.008), (0.007, 0.012), 60.0, (0.03, 0.03)),
-    # Standalone GNSS: u-blox NEO-M9N data sheet (UBX-19014285), horizontal
-    # position accuracy 2.0 m CEP, velocity 0.05 m/s. A standalone fix's
-    # error is mostly slow (ionosphere, orbits, multipath): a bias of 1 m per
-    # axis (1.2 m CEP) over 300 s, vertical 1.5 m, and 0.1 m of white noise
-    # left after the EKF's smoothing.
-    "gnss": NavNoise("gnss", (0.1, 0.15), (1.0, 1.5), 300.0, (0.05, 0.08)),
+    # Standalone GNSS: the same receiver without corrections, "PVT 1.5 m CEP"
+    # (u-blox ZED-F9P data sheet), velocity 0.05 m/s. A standalone fix's error
+    # is mostly slow (ionosphere, orbits, multipath): a bias of 1.25 m per
+    # axis (with the white part, 1.5 m CEP) correlated over 300 s, and 0.1 m
+    # of white noise left after the EKF's smoothing. The data sheet gives no
+    # vertical figure: 1.6 times the horizontal (2 m), the usual ratio of
+    # vertical to horizontal dilution of precision (chosen).
+    "gnss": NavNoise("gnss", (0.1, 0.15), (1.25, 2.0), 300.0, (0.05, 0.08)),
 }
 
 FAULT_KINDS = ("glitch", "origin_reset", "reboot")
@@ -270,6 +275,25 @@ def parse_fleet(raw: Any, file: str, sysids: set[int]) -> FleetSpec:
     return dataclasses.replace(d, **values)
 
 
+def scenario_with_fleet(scenario: Any, fleet: object, path: str | Path) -> Any:
+    """The scenario with its ``fleet:`` section replaced (e.g. ``"ideal"``),
+    written to ``path`` for the simulator and the companions to read (its
+    helicopter and formation files named by absolute path), and loaded."""
+    from companion.config.scenario import load_scenario
+
+    src = Path(scenario.file)
+    data = load_yaml(src)
+    data["helicopter"] = str(Path(scenario.params_file).resolve())
+    if isinstance(data.get("formation"), str):
+        fp = Path(data["formation"])
+        data["formation"] = str((fp if fp.is_absolute() or fp.exists() else src.parent / fp).resolve())
+    data["fleet"] = fleet
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_scenario(path)
+
+
 def _range(s: Section, name: str, default: tuple[float, float]) -> tuple[float, float]:
     if not s.has(name):
         s.raw(name, None)
@@ -295,4 +319,5 @@ __all__ = [
     "NavNoise",
     "VehicleOverrides",
     "parse_fleet",
+    "scenario_with_fleet",
 ]

@@ -36,13 +36,23 @@ class FormationNetwork:
     companion itself (roles, requests) for its caller to answer."""
 
     def __init__(
-        self, sock: socket.socket, codec: Codec, sysid: int, network: Iterable[Address], period_s: float
+        self,
+        sock: socket.socket,
+        codec: Codec,
+        sysid: int,
+        network: Iterable[Address],
+        period_s: float,
+        epoch_us: int = 0,
     ) -> None:
         self.sock = sock
         self.codec = codec
         self.sysid = sysid
         self.network = [a.sockaddr for a in network]
         self.period = period_s
+        # States go out stamped in Unix µs (GPS time) in a real fleet, time
+        # since boot in an ideal one (epoch 0); inside, times count from the
+        # group epoch (``LeaderData.t_us``, ``own``).
+        self.epoch_us = int(epoch_us)
         self.counters: Counter[str] = Counter()
         self.peers: dict[int, LeaderData] = {}  # the last state of every peer heard, by system id
         self.peer_heard: dict[int, float] = {}  # wall time of any valid frame from a peer companion
@@ -93,7 +103,7 @@ class FormationNetwork:
         followers, neighbours for collision avoidance, a curious ground
         station) with SET_MESSAGE_INTERVAL for ODOMETRY."""
         self.own = (x, t_us)
-        data = self.codec.encode(state_to_odometry(x, t_us))
+        data = self.codec.encode(state_to_odometry(x, t_us + self.epoch_us))
         for addr, until in list(self.subscribers.items()):
             if now > until:
                 del self.subscribers[addr]
@@ -165,8 +175,9 @@ class FormationNetwork:
                     self.counters["rejected_peer_state"] += 1
                     continue
                 prev = self.peers.get(src)
-                if prev is None or m.time_usec > prev.t_us:
-                    self.peers[src] = LeaderData(int(m.time_usec), x)
+                t_us = int(m.time_usec) - self.epoch_us
+                if prev is None or t_us > prev.t_us:
+                    self.peers[src] = LeaderData(t_us, x)
                 self.known.add(src)
             # A peer's address is learnt from a frame that was used, not from any valid one.
             if m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
@@ -214,7 +225,7 @@ class FormationNetwork:
                 # waiting for it), encoded anew: with signing, the same bytes again
                 # would be a replay to a follower that had them before its lapse.
                 x, t_us = self.own
-                self.send(state_to_odometry(x, t_us), addr)
+                self.send(state_to_odometry(x, t_us + self.epoch_us), addr)
         self.send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, src, comp), addr)
 
     def alive(self, sysid: int, now: float, within_s: float) -> bool:

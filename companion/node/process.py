@@ -119,7 +119,8 @@ class Companion:
         self.vehicle = VehicleLink(
             vehicle_link, o.sysid, self.codec, fleet.companion, sc.home, fleet.epoch_unix_s, self.period
         )
-        self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period)
+        epoch_us = round(fleet.epoch_unix_s * 1e6) if fleet.companion.clock == "gps" else 0
+        self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period, epoch_us=epoch_us)
         path = VirtualLeader(sc.path) if sc.path is not None else None
         known = set(o.known_sysids or sc.sysids)
         self.sup = Supervisor(o.sysid, known, path is not None, o.residual_limit)
