@@ -132,7 +132,7 @@ class Sensors:
                 age, drift, unix_err = 0.0, 0.0, 0.0
             if not spec.origins and (o is None or o.origin_offset_m is None):
                 offset = np.zeros(3)
-            v = _Vehicle(self.home, self.home.to_geodetic(offset), age, drift, unix_err)
+            v = _Vehicle(self.home, _on_grid(self.home.to_geodetic(offset)), age, drift, unix_err)
             self.vehicles.append(v)
         for v, nav in zip(self.vehicles, self.nav, strict=True):
             # The bias starts in its stationary distribution.
@@ -256,8 +256,15 @@ class Sensors:
     def _reset_origin(self, i: int, p_home: np.ndarray) -> None:
         """Vehicle i's EKF origin moves to its position ``p_home`` (home NED)."""
         v = self.vehicles[i]
-        v.set_origin(self.home.to_geodetic(np.asarray(p_home, dtype=float)))
+        v.set_origin(_on_grid(self.home.to_geodetic(np.asarray(p_home, dtype=float))))
         v.origin_version += 1
+
+
+def _on_grid(p: GeoPoint) -> GeoPoint:
+    """A position as autopilots keep their origin: 1e-7 degrees and whole
+    millimetres (ArduPilot's ``Location``, PX4's reference), so that
+    GPS_GLOBAL_ORIGIN tells it exactly."""
+    return GeoPoint(round(p.lat_deg * 1e7) / 1e7, round(p.lon_deg * 1e7) / 1e7, round(p.alt_m * 1000) / 1000)
 
 
 __all__ = ["Reading", "Sensors"]
