@@ -1,6 +1,6 @@
 """Flight quality of the paper's scenario in a real fleet (docs/fleet.md).
 
-    python benchmarks/fleet_quality.py [--base-port N] [--cases NAME,...] [--duration S] [--json FILE]
+    python benchmarks/fleet_quality.py [--base-port N] [--cases NAME,...] [--duration S] [--scenario FILE] [--json FILE]
     python benchmarks/fleet_quality.py --analyse RUN_DIR [SCENARIO]
 
 Each case is ``heliform-gcs fly`` of configs/paper_triangle6.yaml with its
@@ -57,6 +57,11 @@ CASES: dict[str, object] = {
     },
     "origin_reset": {"nav": "rtk", "faults": [{"kind": "origin_reset", "sysid": 3, "at_s": 50}]},
     "reboot": {"nav": "rtk", "faults": [{"kind": "reboot", "sysid": 2, "at_s": 50, "duration_s": 3}]},
+    # The state filter's gains (docs/fleet.md): off, the default, slower.
+    "rtk_nofilter": {"nav": "rtk", "companion": {"filter": "off"}},
+    "rtk_filter_0.1": {"nav": "rtk", "companion": {"filter": {"position_gain": 0.1, "velocity_gain": 0.15}}},
+    "rtk_filter_0.05": {"nav": "rtk", "companion": {"filter": {"position_gain": 0.05, "velocity_gain": 0.08}}},
+    "rtk_no_attitude_noise": {"nav": "rtk", "attitude_noise_deg": 0, "yaw_noise_deg": 0, "rate_noise_dps": 0},
 }
 
 
@@ -140,12 +145,16 @@ def truth_errors(run: Path, scenario_file: Path) -> dict:
     }
 
 
-def fly_case(name: str, fleet: object, folder: Path, base_port: int, duration: float | None) -> dict:
-    scenario = write_case(fleet, folder / name)
+def fly_case(
+    name: str, fleet: object, folder: Path, base_port: int, duration: float | None, base: Path = PAPER
+) -> dict:
+    scenario = write_case(fleet, folder / name, base)
     run = folder / name / "run"
     cmd = ["heliform-gcs", "fly", str(scenario), "--out", str(run), "--no-progress", "--base-port", str(base_port)]
     if duration is not None:
         cmd += ["--duration", str(duration)]
+    if name == "ideal":
+        cmd.append("--ideal")  # the same as its fleet: ideal, as a user would ask for it
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
@@ -182,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--base-port", type=int, default=22000, help="the flights' port block (default: 22000)")
     ap.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of: {', '.join(CASES)}")
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
+    ap.add_argument("--scenario", metavar="FILE", help="another scenario than the paper's (its fleet: replaced)")
     ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     ap.add_argument("--keep", metavar="DIR", help="keep the runs in DIR (default: a temporary folder)")
     ap.add_argument("--analyse", nargs="+", metavar="PATH", help="RUN_DIR [SCENARIO]: the figures of a flown run")
@@ -200,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.keep) if args.keep else Path(tmp)
         for name in names:
-            results[name] = fly_case(name, CASES[name], folder, args.base_port, args.duration)
+            base = Path(args.scenario).resolve() if args.scenario else PAPER
+            results[name] = fly_case(name, CASES[name], folder, args.base_port, args.duration, base)
             print(f"{name}: " + ", ".join(f"{k} {v:.4g}" for k, v in results[name].items()), flush=True)
     print(table(results))
     if args.json:

@@ -8,6 +8,12 @@ every message, rate and unit; docs/actuators.md the actuator mapping).
 HEARTBEAT's custom_mode is the world's flight mode (``world.py``):
 ``STANDBY`` 0, ``HOVER_HOLD`` 1, ``OFFBOARD`` 2, ``LAND`` 3, set with
 MAV_CMD_DO_SET_MODE.
+
+In a real fleet the telemetry is the world's sensor readings
+(``sensors.Reading``): stamped on the autopilot's own board clock, positions
+from its own EKF origin (GPS_GLOBAL_ORIGIN, HOME_POSITION; sent at once on
+boot and on every change, before the state they change), SYSTEM_TIME with
+its GPS Unix time; a rebooting autopilot is silent.
 """
 
 from __future__ import annotations

@@ -17,6 +17,12 @@ an ``(n, 4)`` float64 array of rotor inputs ``[M_phi, M_theta, T_M, T_T]``
 (``HeliParams`` units); a row of NaN means "no new command" (the last one
 holds, and the failsafe clock runs on).
 
+What the autopilots *report* is the sensors' business (``sensors.py``): in a
+real fleet (the scenario's ``fleet:``, docs/fleet.md) each has its own board
+clock, EKF origin, navigation errors, latency and faults, advanced after
+every step from a random stream of its own; in an ideal fleet
+(``sensors`` None) the telemetry is the truth on the world's clock.
+
 The UDP simulator (``simulator.py``) and the in-process closed loop
 (``inprocess.py``) both fly this one world; they differ only in how the
 commands and mode changes reach it. ``checks.check_world`` tests the
