@@ -137,7 +137,8 @@ def test_faults_glitch_origin_reset_reboot():
         s.sample(k * DT, x)
     g, o, b = s.readings
     assert g.x[0] - x[0, 0] == pytest.approx(5.0, abs=1e-6)  # the jump, at once (tau 0)
-    assert o.origin_version == 1 and np.allclose(o.x[0:3], 0.0, atol=1e-6)  # the origin is where it was
+    # The new origin is where it was, on the autopilot's 1e-7 deg grid (1.1 cm north, 0.7 cm east).
+    assert o.origin_version == 1 and np.all(np.abs(o.x[0:3]) <= [0.006, 0.004, 0.0005])
     assert not b.online  # rebooting
     for k in range(11, 71):
         s.sample(k * DT, x)
@@ -169,3 +170,27 @@ def test_a_world_with_a_real_fleet_is_the_same_for_a_seed():
         ideal.step(None, DT)
     assert ideal.sensors is None and np.array_equal(ideal.states, ta)
     assert math.isfinite(float(a.sum()))
+
+
+@pytest.mark.parametrize(
+    ("fleet", "message"),
+    [
+        ("realistic", "fleet: must be ideal, real or a mapping"),
+        ({"nav": "dgps"}, "fleet.nav: must be one of perfect, rtk, gnss"),
+        ({"faults": [{"kind": "reboot", "sysid": 9, "at_s": 1}]}, "fleet.faults[0].sysid: system id 9"),
+        ({"faults": [{"kind": "meteor", "sysid": 1, "at_s": 1}]}, "fleet.faults[0].kind: must be one of"),
+        ({"boot_age_s": [600, 20]}, "fleet.boot_age_s: must be a number >= 0 or a range"),
+        ({"companion": {"filter": {"position_gain": 0}}}, "fleet.companion.filter.position_gain: must be > 0"),
+        ({"vehicles": {7: {"nav": "rtk"}}}, "fleet.vehicles: system id 7 is not one of the vehicles"),
+        ({"drfit_ppm": 3}, "fleet.drfit_ppm: unknown key"),
+    ],
+)
+def test_a_bad_fleet_section_is_one_message_naming_the_key(tmp_path, fleet, message):
+    from support.flight import write_scenario
+
+    from companion.config.loader import ConfigError
+
+    path = write_scenario(tmp_path / "s.yaml", [{"sysid": 1, "north_m": 0, "east_m": 0}], fleet=fleet)
+    with pytest.raises(ConfigError) as exc:
+        load_scenario(path)
+    assert message in str(exc.value)
