@@ -172,8 +172,8 @@ COLUMNS = [
     ("yaw_rms_deg", "yaw RMS", 1.0, "{:.2f}°"),
     ("gust_peak_m", "gust peak", 100.0, "{:.1f} cm"),
     ("min_separation_m", "min sep", 1.0, "{:.2f} m"),
-    ("du_moment_rms_nm", "Δu moment RMS", 1.0, "{:.4f} N m"),
-    ("du_thrust_rms_n", "Δu thrust RMS", 1.0, "{:.3f} N"),
+    ("du_moment_rms_nm", "Δu moment RMS", 1000.0, "{:.3f} mN m"),
+    ("du_thrust_rms_n", "Δu thrust RMS", 1000.0, "{:.1f} mN"),
 ]
 
 
@@ -181,7 +181,7 @@ def table(results: dict[str, dict]) -> str:
     head = "| case | " + " | ".join(c[1] for c in COLUMNS) + " |"
     rows = [head, "|" + " --- |" * (len(COLUMNS) + 1)]
     for name, r in results.items():
-        cells = [fmt.format(r[key] * scale) for key, _, scale, fmt in COLUMNS]
+        cells = ["—" if not math.isfinite(r[key]) else fmt.format(r[key] * scale) for key, _, scale, fmt in COLUMNS]
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
 

@@ -19,9 +19,17 @@ Attitude and body rates pass through: their lag would be paid in the
 attitude loop's stability margin, and their noise is small against the
 position terms (docs/fleet.md measures both).
 
-A position jump (a GPS glitch fused at once, a reboot's new origin not yet
-announced) larger than ``gate_m`` is held off for ``gate_s``: the filter
-coasts on its prediction; a jump that persists is then accepted at once.
+A position that departs from the prediction by more than ``gate_m`` (a
+GPS glitch, which the autopilot's EKF fuses within its glitch radius while
+the velocity says nothing moved; a reboot's new origin not yet announced)
+is held off for up to ``gate_s``: the filter coasts on the measured
+velocity (RTK's 3 cm/s of white noise walks 1 cm in 10 s) and takes the
+positions again as soon as they agree with it; a departure that persists
+is then accepted at once. Without this a follower flies its glitch's metres
+off its slot, and its followers, flying on its published position, do not
+(the paper's scenario: a 5 m glitch on helicopter 2 put it 2 cm from
+helicopter 4; docs/fleet.md). The gate, 0.5 m, is five standard deviations
+of the GNSS preset's white noise.
 """
 
 from __future__ import annotations
@@ -34,7 +42,7 @@ import numpy as np
 class StateFilter:
     """Constant-gain filter of the 12-state's position and velocity (NED, group frame)."""
 
-    def __init__(self, position_gain: float, velocity_gain: float, gate_m: float = 3.0, gate_s: float = 0.5) -> None:
+    def __init__(self, position_gain: float, velocity_gain: float, gate_m: float = 0.5, gate_s: float = 10.0) -> None:
         if not (0 < position_gain <= 1 and 0 < velocity_gain <= 1):
             raise ValueError("filter gains must be in (0, 1]")
         self.kp = position_gain
@@ -67,7 +75,7 @@ class StateFilter:
                 self.gated += 1
                 out = np.array(z, dtype=float)
                 out[0:3] = pred
-                out[3:6] = x[3:6]
+                out[3:6] = x[3:6] + self.kv * (z[3:6] - x[3:6])
                 self.x, self.t = out, t
                 return out.copy()
             pred = z[0:3].copy()  # it persisted: the new position is the position
