@@ -1,13 +1,17 @@
 """``heliform-companion``: the process that flies one helicopter.
 
-    heliform-companion --sysid 1 --role leader --group 1,2
+    heliform-companion --sysid 1 --role leader --group 1,2 --arm --take-control
+    heliform-companion --sysid 1 --role leader --output attitude   # PX4 >= 1.14, ArduPilot
     heliform-companion --sysid 2 --scheme l-alpha --leader 1 --params 4,180,0,0 --group 1,2
     heliform-companion prepare                    # compile the kernels once, time them
 
 Defaults: the vehicle at udpout:127.0.0.1:(14560 + SYSID) (the SITL's
 port), the formation network on udpin:127.0.0.1:(14700 + SYSID); ``--group``
 publishes to every listed companion at its default port, ``--network`` to
-any address (repeatable; a ground station, a remote board).
+any address (repeatable; a ground station, a remote board). The companion
+arms its vehicle only with ``--arm`` and switches it to the autopilot's
+offboard mode only with ``--take-control``; otherwise a pilot or ground
+station does, and the companion flies once the vehicle is in that mode.
 """
 
 from __future__ import annotations
@@ -59,6 +63,23 @@ def build_parser() -> argparse.ArgumentParser:
         default=0.5,
         metavar="S",
         help="hold when a leader's data is older (default 0.5 s)",
+    )
+    ap.add_argument(
+        "--output",
+        choices=("actuators", "attitude"),
+        help="set-points: actuators (SET_ACTUATOR_CONTROL_TARGET, PX4 <= 1.13) or attitude "
+        "(SET_ATTITUDE_TARGET, PX4 >= 1.14 and ArduPilot); default: the scenario's output key, else actuators",
+    )
+    ap.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        help="the autopilot's firmware, for its mode numbers (default: from its HEARTBEAT)",
+    )
+    ap.add_argument("--arm", action="store_true", help="arm the vehicle for the takeover (default: never arm it)")
+    ap.add_argument(
+        "--take-control",
+        action="store_true",
+        help="switch the vehicle to the autopilot's offboard mode (default: wait until someone else does)",
     )
     ap.add_argument("--duration", type=float, metavar="S", help="stop at this vehicle time")
     ap.add_argument("--summary", metavar="FILE", help="write the loop statistics and counters as JSON at exit")
@@ -152,6 +173,10 @@ def _main(argv: list[str] | None = None) -> int:
             initial_role=role,
             known_sysids=tuple(sorted(known)),
             signing=signing_from_args(args),
+            arm=args.arm,
+            take_control=args.take_control,
+            output=args.output or scenario.output,
+            autopilot=args.autopilot,
         )
         # The sockets first: a busy port ends here, before a minute of loading.
         companion = Companion(options, *open_sockets(options))

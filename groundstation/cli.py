@@ -44,6 +44,17 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="vehicle K listens on N+K, companion K on N+140+K (default: 14560, or a free block when that is taken)",
     )
+    fly.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        help="the SITL's autopilot profile (default: the scenario's autopilot key, else px4)",
+    )
+    fly.add_argument(
+        "--output",
+        choices=("actuators", "attitude"),
+        help="what the companions send: rotor commands or attitude targets (default: the scenario's output key, "
+        "else actuators)",
+    )
     add_signing_arguments(fly)
 
     def flight_args(p):
@@ -202,13 +213,19 @@ def _fly(args) -> int:
     from groundstation.formation import formation_of
 
     scenario = load_scenario(args.scenario)
+    scenario = scenario.with_changes(
+        autopilot=args.autopilot or scenario.autopilot, output=args.output or scenario.output
+    )
+    if scenario.autopilot == "ardupilot" and scenario.output == "actuators":
+        raise ValueError("autopilot ardupilot takes no actuator controls: fly it with --output attitude")
     formation = formation_of(scenario)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be > 0 (got {args.duration})")
     out = run_folder(args.out)
     print(
         f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, "
-        f"{'real time' if args.realtime else 'lockstep'}), logs in {out}",
+        f"{'real time' if args.realtime else 'lockstep'}; autopilot {scenario.autopilot}, output {scenario.output}), "
+        f"logs in {out}",
         flush=True,
     )
     try:

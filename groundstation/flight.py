@@ -498,6 +498,8 @@ def _fly(
         "seed": seed,
         "duration_s": duration,
         "clock": "realtime" if realtime else "lockstep",
+        "autopilot": scenario.autopilot,
+        "output": scenario.output,
         "gcs": f"127.0.0.1:{link.port}",
         "vehicles": {str(s): f"127.0.0.1:{base + s}" for s in scenario.sysids},
         "companions": {str(s): f"{a[0]}:{a[1]}" for s, a in comp_addr.items()},
@@ -538,6 +540,8 @@ def _fly(
             str(out_dir / "states.bin"),
             "--summary",
             str(out_dir / "sitl.json"),
+            "--autopilot",
+            scenario.autopilot,
             *child_signing,
         ]
         sitl += ["--clock", "realtime"] if realtime else ["--clock", "lockstep", "--start-gate"]
@@ -562,6 +566,11 @@ def _fly(
                 str(duration),
                 "--summary",
                 str(out_dir / f"companion{s}.json"),
+                # A simulated flight: the companions arm and take control themselves.
+                "--output",
+                scenario.output,
+                "--arm",
+                "--take-control",
                 *child_signing,
             ]
             for o in scenario.sysids:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.config.loader import ConfigError
+from companion.mav.autopilots import profile_of
 from companion.mav.codec import mav
 from companion.mav.link import AddressError, parse_address
 from companion.mav.protocol import REASONS, STATE_NAMES, Role
@@ -25,8 +26,13 @@ from companion.mav.signing import Signing
 from groundstation.flight import GroundLink, assign_roles, strict_json
 from groundstation.formation import Formation, load_formation, plan_transition
 
-MODES = {0: "STANDBY", 1: "HOVER_HOLD", 2: "OFFBOARD", 3: "LAND"}
 SCHEMES = {0: "track", 1: "l-alpha", 2: "l-l"}
+
+
+def _mode_name(hb) -> str:
+    """A vehicle HEARTBEAT's mode as its firmware names it (PX4's, ArduPilot's)."""
+    profile = profile_of(hb.autopilot)
+    return profile.mode_name(hb.custom_mode) if profile is not None else str(hb.custom_mode)
 
 
 @dataclass
@@ -146,7 +152,7 @@ def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
                 if comp == 1:
                     row["vehicle_seen"] = time.monotonic()
                     if kind == "HEARTBEAT":
-                        row["mode"] = MODES.get(m.custom_mode, str(m.custom_mode))
+                        row["mode"] = _mode_name(m)
                         row["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                     elif kind == "LOCAL_POSITION_NED":
                         row["t_s"] = m.time_boot_ms / 1000.0

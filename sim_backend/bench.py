@@ -29,7 +29,10 @@ def client(base_port: int, n: int, seconds: float) -> None:
     """The scripted side (runs in its own process)."""
     from companion.config.loader import load_heli_params
     from companion.mav.actuators import input_to_controls
-    from sim_backend.vehicle import OFFBOARD
+    from companion.mav.autopilots import DEFAULT_PROFILE, OFFBOARD
+
+    offboard_mode = DEFAULT_PROFILE.mode(OFFBOARD)
+    main, sub = DEFAULT_PROFILE.set_mode_params(offboard_mode)
 
     params = load_heli_params()
     controls = input_to_controls(params.hover_input, params)
@@ -53,7 +56,7 @@ def client(base_port: int, n: int, seconds: float) -> None:
                             sysid, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0
                         ),
                         mav.MAVLink_command_long_message(
-                            sysid, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, OFFBOARD, 0, 0, 0, 0, 0
+                            sysid, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0
                         ),
                     ):
                         sock.sendto(codec.encode(msg), ("127.0.0.1", port))
@@ -77,7 +80,7 @@ def client(base_port: int, n: int, seconds: float) -> None:
                 )
             elif msgid == mav.MAVLINK_MSG_ID_HEARTBEAT:
                 for m in codec.decode(data[a:b]):
-                    if m.custom_mode == OFFBOARD:
+                    if m.custom_mode == offboard_mode:
                         offboard.add(sysid)
 
 

@@ -3,6 +3,7 @@
     heliform-sitl                                   # the paper's six, real time
     heliform-sitl --out udpout:127.0.0.1:14550      # ... and telemetry to a ground station
     heliform-sitl my_scenario.yaml --clock lockstep --state-log states.bin
+    heliform-sitl --autopilot ardupilot             # ... behaving as ArduPilot (default: PX4)
     heliform-sitl --bench                           # sim-seconds per wall-second for 1..48 vehicles
 
 Vehicle N listens on 127.0.0.1:(14560 + N) for its companion and anyone else.
@@ -65,11 +66,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: hold simulated time at 0 until every vehicle is in OFFBOARD",
     )
     ap.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        help="the autopilot profile every vehicle behaves as (default: the scenario's autopilot key, else px4)",
+    )
+    ap.add_argument(
         "--failsafe-timeout",
         type=float,
-        default=0.3,
+        default=None,
         metavar="S",
-        help="hover-hold after S simulated seconds without actuator commands",
+        help="offboard loss after S simulated seconds without set-points (default: the profile's "
+        "COM_OF_LOSS_T 1 s or GUID_TIMEOUT 3 s)",
     )
     ap.add_argument("--summary", metavar="FILE", help="write the end-of-run counters as JSON")
     ap.add_argument("--bench", action="store_true", help="run the lockstep benchmark instead of a flight")
@@ -107,6 +114,14 @@ def _main(argv: list[str] | None = None) -> int:
         from sim_backend.simulator import SimOptions, Simulator
 
         scenario = load_scenario(args.scenario)
+        if args.autopilot is not None:
+            scenario = scenario.with_changes(autopilot=args.autopilot)
+        from sim_backend.autopilot import firmware_named
+
+        firmware = firmware_named(scenario.autopilot)
+        timeout = firmware.profile.offboard_loss_default_s if args.failsafe_timeout is None else args.failsafe_timeout
+        if not (timeout > 0 and timeout < 1e6):
+            raise ValueError(f"--failsafe-timeout {args.failsafe_timeout}: must be a number of seconds > 0")
         options = SimOptions(
             clock=args.clock,
             bind_host=args.bind,
@@ -114,7 +129,7 @@ def _main(argv: list[str] | None = None) -> int:
             outs=outs,
             lockstep_timeout_s=args.lockstep_timeout,
             start_gate=args.start_gate,
-            failsafe_timeout_s=args.failsafe_timeout,
+            failsafe_timeout_s=timeout,
             seed=args.seed,
             state_log=args.state_log,
             signing=signing_from_args(args),
@@ -144,8 +159,8 @@ def _main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _stop)
     ports = ", ".join(f"{s}: {args.bind}:{p}" for s, p in sim.ports().items())
     print(
-        f"heliform-sitl: {scenario.name}; {len(sim.vehicles)} vehicles ({ports}); clock {args.clock}"
-        + (f"; telemetry to {', '.join(map(str, outs))}" if outs else ""),
+        f"heliform-sitl: {scenario.name}; {len(sim.vehicles)} vehicles ({ports}); clock {args.clock}; "
+        f"autopilot {scenario.autopilot}" + (f"; telemetry to {', '.join(map(str, outs))}" if outs else ""),
         flush=True,
     )
     try:

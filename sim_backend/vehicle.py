@@ -5,9 +5,10 @@ truth, modes and failsafe live there): system id N, component 1
 (``MAV_COMP_ID_AUTOPILOT1``), its own UDP socket. Wire types are translated
 to the world's domain values here and nowhere else (docs/sitl.md lists
 every message, rate and unit; docs/actuators.md the actuator mapping).
-HEARTBEAT's custom_mode is the world's flight mode (``world.py``):
-``STANDBY`` 0, ``HOVER_HOLD`` 1, ``OFFBOARD`` 2, ``LAND`` 3, set with
-MAV_CMD_DO_SET_MODE.
+The vehicle speaks as its autopilot profile's firmware (``autopilot.py``,
+docs/autopilots.md): HEARTBEAT's autopilot and custom_mode are PX4's or
+ArduPilot's, and so are the modes MAV_CMD_DO_SET_MODE and SET_MODE take,
+the set-points its offboard mode accepts and the parameters' names.
 """
 
 from __future__ import annotations
@@ -26,7 +27,9 @@ from companion.mav.codec import REJECTIONS, Codec, mav
 from companion.mav.link import Address
 from companion.mav.protocol import COMPANION_COMPID, euler_to_quaternion, state_to_odometry
 from companion.mav.signing import Signing
-from sim_backend.world import HOVER_HOLD, LAND, MODE_NAMES, OFFBOARD, STANDBY, Autopilot, World
+from sim_backend.attitude_loop import AttitudeSetpoint
+from sim_backend.autopilot import FirmwareAutopilot, Param, firmware_params
+from sim_backend.world import HOVER_HOLD, LAND, MODE_NAMES, OFFBOARD, STANDBY, World
 
 __all__ = ["HOVER_HOLD", "LAND", "MODE_NAMES", "OFFBOARD", "STANDBY", "SimVehicle", "VehicleOptions"]
 SEVERITY = {"info": mav.MAV_SEVERITY_INFO, "notice": mav.MAV_SEVERITY_NOTICE, "warning": mav.MAV_SEVERITY_WARNING}
@@ -70,6 +73,15 @@ MSG_IDS = {
 }
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
 EARTH_RADIUS_M = 6_378_137.0
+# SET_ATTITUDE_TARGET.type_mask bits (MAVLink ATTITUDE_TARGET_TYPEMASK_*).
+IGNORE_ROLL_RATE, IGNORE_PITCH_RATE, IGNORE_YAW_RATE, IGNORE_THROTTLE, IGNORE_ATTITUDE = 1, 2, 4, 64, 128
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL): the NAK opcode and its error FileNotFound.
+FTP_NAK, FTP_FILE_NOT_FOUND = 129, 10
+MISSION_TYPES = (
+    mav.MAV_MISSION_TYPE_MISSION,
+    mav.MAV_MISSION_TYPE_FENCE,
+    mav.MAV_MISSION_TYPE_RALLY,
+)
 _REPORTED: set[str] = set()
 
 
@@ -161,8 +173,18 @@ class SimVehicle:
     # ------------------------------------------------------------ the world's view
 
     @property
-    def autopilot(self) -> Autopilot:
+    def autopilot(self) -> FirmwareAutopilot:
         return self.world.autopilots[self.index]
+
+    @property
+    def firmware(self):
+        """The autopilot profile this vehicle speaks as (``autopilot.Firmware``)."""
+        return self.autopilot.firmware
+
+    @property
+    def custom_mode(self) -> int:
+        """HEARTBEAT's custom_mode: the world's mode in the firmware's numbers."""
+        return self.autopilot.custom_mode
 
     @property
     def x(self) -> np.ndarray:
@@ -232,8 +254,25 @@ class SimVehicle:
         kind = msg.get_type()
         if kind == "SET_ACTUATOR_CONTROL_TARGET":
             self._actuators(msg, t)
+        elif kind == "SET_ATTITUDE_TARGET":
+            self._attitude_target(msg)
         elif kind == "COMMAND_LONG":
-            self._command(msg, addr)
+            self._command(
+                msg, addr, [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
+            )
+        elif kind == "COMMAND_INT":
+            # x, y are int32 (degrees * 1e7 for positions), z a float: as the
+            # commands answered here take them, plain numbers.
+            self._command(msg, addr, [msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z])
+        elif kind == "SET_MODE":
+            if msg.target_system == self.sysid:
+                self._set_mode(msg.base_mode, msg.custom_mode)
+        elif kind in ("MISSION_COUNT", "MISSION_CLEAR_ALL", "MISSION_ITEM_INT", "MISSION_ITEM"):
+            if self._for_me(msg):
+                self._mission_upload(msg, kind, addr)
+        elif kind == "FILE_TRANSFER_PROTOCOL":
+            if self._for_me(msg):
+                self._ftp_nak(msg, addr)
         elif kind == "PARAM_REQUEST_LIST":
             if self._for_me(msg):
                 for i in range(len(self._params())):
@@ -248,9 +287,13 @@ class SimVehicle:
             if msg.tc1 == 0:
                 self.send_to(mav.MAVLink_timesync_message(int(self.t * 1e9), msg.ts1), addr)
         elif kind == "MISSION_REQUEST_LIST":
+            # No mission, fence or rally points: an empty list of the type asked for.
             if self._for_me(msg):
                 self.send_to(
-                    mav.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0, 0, 0), addr
+                    mav.MAVLink_mission_count_message(
+                        msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0), 0
+                    ),
+                    addr,
                 )
         elif kind == "HEARTBEAT":
             pass
@@ -283,6 +326,13 @@ class SimVehicle:
         if msg.time_usec < self.command_stamp_us:
             self.counters["stale_commands"] += 1  # reordered or duplicated on the way: the newer one stays
             return
+        if not self.firmware.profile.accepts_actuator_controls:
+            # As the firmware (no handler): ignored. The step counts as
+            # answered, so that lockstep does not wait for a command that
+            # can never come.
+            self.command_stamp_us = int(msg.time_usec)
+            self.counters["ignored_actuator_controls"] += 1
+            return
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1
@@ -290,7 +340,93 @@ class SimVehicle:
         self.counters["actuator_commands"] += 1
         self.world.command(self.index, u)
 
-    def _command(self, msg, addr: tuple[str, int]) -> None:
+    def _attitude_target(self, msg) -> None:
+        """SET_ATTITUDE_TARGET: the attitude loop's set-point (``attitude_loop.py``)."""
+        if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
+            self.counters["wrong_target"] += 1
+            return
+        stamp_us = int(msg.time_boot_ms) * 1000
+        if stamp_us > (self.t + MAX_STAMP_AHEAD_S) * 1e6:
+            self.counters["rejected_stamp"] += 1
+            return
+        if stamp_us < self.command_stamp_us:
+            self.counters["stale_commands"] += 1
+            return
+        mask = int(msg.type_mask)
+        q = None
+        if not mask & IGNORE_ATTITUDE:
+            q = tuple(float(v) for v in msg.q)
+            norm = math.sqrt(sum(v * v for v in q))
+            if not (math.isfinite(norm) and 0.5 < norm < 1.5):
+                self.counters["rejected_attitude"] += 1  # not a rotation
+                return
+            q = tuple(v / norm for v in q)
+        rates = tuple(
+            None if mask & bit else float(r)
+            for bit, r in (
+                (IGNORE_ROLL_RATE, msg.body_roll_rate),
+                (IGNORE_PITCH_RATE, msg.body_pitch_rate),
+                (IGNORE_YAW_RATE, msg.body_yaw_rate),
+            )
+        )
+        thrust = None if mask & IGNORE_THROTTLE else float(msg.thrust)
+        if any(r is not None and not (math.isfinite(r) and abs(r) < 100.0) for r in rates) or (
+            thrust is not None and not math.isfinite(thrust)
+        ):
+            self.counters["rejected_nonfinite"] += 1
+            return
+        if thrust is not None and not 0.0 <= thrust <= 1.0:
+            self.counters["saturated"] += 1
+        self.command_stamp_us = stamp_us
+        if not self.firmware.offboard_needs_stream and self.mode != OFFBOARD:
+            self.counters["ignored_setpoints"] += 1  # ArduPilot takes attitude targets in GUIDED only
+            return
+        self.counters["attitude_targets"] += 1
+        self.autopilot.receive_attitude(AttitudeSetpoint(q, rates, thrust), self.world.t)
+
+    def _set_mode(self, base_mode: float, custom: int | None) -> int:
+        """A mode request in the firmware's numbers; MAV_RESULT_*."""
+        if not int(base_mode) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or custom is None:
+            return mav.MAV_RESULT_DENIED
+        if self.autopilot.request_custom(custom, self.world.t) is not None:
+            return mav.MAV_RESULT_DENIED
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _mission_upload(self, msg, kind: str, addr: tuple[str, int]) -> None:
+        """No mission is flown: an upload is refused at once (a client then
+        stops instead of timing out); clearing what is not there succeeds."""
+        kind_of = getattr(msg, "mission_type", 0)
+        if kind == "MISSION_CLEAR_ALL" or (kind == "MISSION_COUNT" and msg.count == 0):
+            result = mav.MAV_MISSION_ACCEPTED
+        else:
+            result = mav.MAV_MISSION_UNSUPPORTED
+            self.counters["missions_refused"] += 1
+        self.send_to(
+            mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, kind_of, 0), addr
+        )
+
+    def _ftp_nak(self, msg, addr: tuple[str, int]) -> None:
+        """MAVLink FTP is not served: every request is answered with a NAK
+        (FileNotFound), so a ground station falls back to the parameter
+        protocol at once instead of waiting for its FTP time-out."""
+        req = bytes(msg.payload[:12]) if msg.payload else b""
+        if len(req) < 12:
+            return
+        seq = int.from_bytes(req[0:2], "little")
+        payload = bytearray(251)
+        payload[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        payload[2] = req[2]  # session
+        payload[3] = FTP_NAK
+        payload[4] = 1  # size: one error byte
+        payload[5] = req[3]  # the request's opcode
+        payload[12] = FTP_FILE_NOT_FOUND
+        self.counters["ftp_refused"] += 1
+        self.send_to(
+            mav.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(), list(payload)),
+            addr,
+        )
+
+    def _command(self, msg, addr: tuple[str, int], p: list[float]) -> None:
         # The autopilot's commands only: a router forwards a command for the
         # companion (component 191) to every component of the system.
         if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
@@ -298,7 +434,6 @@ class SimVehicle:
             return
         cmd = msg.command
         result = mav.MAV_RESULT_ACCEPTED
-        p = [msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7]
         world, i = self.world, self.index
         refused: str | None = None
         if cmd == mav.MAV_CMD_COMPONENT_ARM_DISARM:
@@ -309,11 +444,8 @@ class SimVehicle:
             else:
                 result = mav.MAV_RESULT_DENIED
         elif cmd == mav.MAV_CMD_DO_SET_MODE:
-            custom = int(p[1]) if math.isfinite(p[1]) else -1
-            if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED or custom not in MODE_NAMES:
-                result = mav.MAV_RESULT_DENIED
-            else:
-                refused = world.set_mode(i, custom)
+            base = int(p[0]) if math.isfinite(p[0]) else 0
+            result = self._set_mode(base, self.firmware.profile.custom_mode_of(p[1], p[2]))
         elif cmd == mav.MAV_CMD_NAV_LAND:
             refused = world.land(i)
         elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
@@ -351,49 +483,38 @@ class SimVehicle:
 
     # ------------------------------------------------------------ parameters
 
-    def _params(self) -> list[tuple[str, float, bool]]:
-        """(name, value, writable): a short list, enough for MAVProxy and QGC."""
-        t = self.truth
-        return [
-            ("SIM_MASS_KG", t.mass_kg, False),
-            ("SIM_IXX", t.inertia[0, 0], False),
-            ("SIM_IYY", t.inertia[1, 1], False),
-            ("SIM_IZZ", t.inertia[2, 2], False),
-            ("FS_TIMEOUT_S", self.autopilot.failsafe_timeout_s, True),
-            ("SYSID_THISMAV", float(self.sysid), False),
-        ]
+    def _params(self) -> list[Param]:
+        """The profile's parameters by the firmware's names, then the simulator's (``autopilot.firmware_params``)."""
+        return firmware_params(self.firmware, self.autopilot, self.sysid, self.truth)
 
     def _send_param(self, index: int, addr: tuple[str, int]) -> None:
         params = self._params()
-        name, value, _ = params[index]
+        p = params[index]
         self.send_to(
-            mav.MAVLink_param_value_message(name.encode(), float(value), mav.MAV_PARAM_TYPE_REAL32, len(params), index),
+            mav.MAVLink_param_value_message(
+                p.name.encode(), float(p.get()), mav.MAV_PARAM_TYPE_REAL32, len(params), index
+            ),
             addr,
         )
 
     def _param_read(self, msg, addr: tuple[str, int]) -> None:
         params = self._params()
         name = _param_name(msg.param_id)
-        for i, (n, _, _) in enumerate(params):
-            if (msg.param_index >= 0 and i == msg.param_index) or (msg.param_index < 0 and n == name):
+        for i, p in enumerate(params):
+            if (msg.param_index >= 0 and i == msg.param_index) or (msg.param_index < 0 and p.name == name):
                 self._send_param(i, addr)
                 return
         self.counters["unknown_param"] += 1
 
     def _param_set(self, msg, addr: tuple[str, int]) -> None:
         name = _param_name(msg.param_id)
-        for i, (n, _, writable) in enumerate(self._params()):
-            if n == name:
-                if (
-                    writable
-                    and n == "FS_TIMEOUT_S"
-                    and math.isfinite(msg.param_value)
-                    and 0.05 <= msg.param_value <= 10
-                ):
-                    self.autopilot.failsafe_timeout_s = float(msg.param_value)
+        for i, p in enumerate(self._params()):
+            if p.name == name:
+                if p.accepts(msg.param_value):
+                    p.set(float(msg.param_value))
                 else:
                     self.counters["rejected_param_set"] += 1
-                self._send_param(i, addr)
+                self._send_param(i, addr)  # the value now, set or not (the protocol's answer)
                 return
         self.counters["unknown_param"] += 1
 
@@ -491,7 +612,7 @@ class SimVehicle:
                 else mav.MAV_STATE_STANDBY
             )
             return mav.MAVLink_heartbeat_message(
-                mav.MAV_TYPE_HELICOPTER, mav.MAV_AUTOPILOT_GENERIC, base, self.mode, status, 3
+                mav.MAV_TYPE_HELICOPTER, self.firmware.profile.autopilot, base, self.custom_mode, status, 3
             )
         if name == "ATTITUDE":
             return mav.MAVLink_attitude_message(ms, *x[6:12].tolist())
@@ -528,18 +649,23 @@ class SimVehicle:
             errors = sum(self.codec.counters[k] for k in REJECTIONS)
             rx = max(self.codec.counters["rx_datagrams"], 1)
             drop = min(int(10000 * errors / rx), 10000)
+            # No geofence (neither present nor enabled) is also no breach:
+            # its health bit stays set, as the firmwares report it; a clear
+            # bit is what ground stations read as "fence breach".
+            health = present | mav.MAV_SYS_STATUS_GEOFENCE
             return mav.MAVLink_sys_status_message(
-                present, present, present, 100, 16800, -1, -1, drop, min(errors, 65535), 0, 0, 0, 0
+                present, present, health, 100, 16800, -1, -1, drop, min(errors, 65535), 0, 0, 0, 0
             )
         if name == "SYSTEM_TIME":
             return mav.MAVLink_system_time_message(self.options.wall_epoch_us + us, ms)
         if name == "ACTUATOR_CONTROL_TARGET":
             return mav.MAVLink_actuator_control_target_message(us, 0, input_to_controls(self.applied, self.nominal))
         if name == "AUTOPILOT_VERSION":
-            # SET_ACTUATOR_TARGET (32) is no longer named in pymavlink's dialect.
-            caps = mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | 32 | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+            # What is served: no FTP (bit 32), no mission; the reserved
+            # SET_ACTUATOR_TARGET bit is set by neither firmware.
+            fw = self.firmware
             return mav.MAVLink_autopilot_version_message(
-                caps, 0x01000000, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid
+                fw.capabilities, fw.version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, self.sysid
             )
         raise KeyError(name)
 

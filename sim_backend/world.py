@@ -36,7 +36,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -235,6 +235,7 @@ class World:
         failsafe_timeout_s: float = 0.3,
         max_plant_step_s: float = 0.002,
         seed: int = 0,
+        autopilot_factory: Callable[..., Autopilot] | None = None,
     ) -> None:
         if not airframes:
             raise ValueError("a world needs at least one airframe")
@@ -250,6 +251,9 @@ class World:
         self.failsafe_timeout_s = float(failsafe_timeout_s)
         self.max_plant_step_s = float(max_plant_step_s)
         self.seed = seed
+        # What flies each helicopter: this module's Autopilot, or a firmware
+        # profile's (sim_backend.autopilot), built anew on every reset.
+        self.autopilot_factory = autopilot_factory or Autopilot
         self._k = np.empty((6, NX))
         self._substeps: dict[float, int] = {}
         self.reset(seed)
@@ -262,8 +266,10 @@ class World:
         failsafe_timeout_s: float = 0.3,
         max_plant_step_s: float = 0.002,
     ) -> World:
-        """The scenario's helicopters (in its order), wind and ground; ``seed``
-        overrides the scenario's."""
+        """The scenario's helicopters (in its order), wind and ground, flown by
+        its autopilot profile; ``seed`` overrides the scenario's."""
+        from sim_backend.autopilot import autopilot_factory
+
         sysids = scenario.sysids
         gusty = scenario.targets(scenario.gust.targets) if scenario.gust else ()
         turbulent = scenario.targets(scenario.turbulence.targets)
@@ -288,6 +294,7 @@ class World:
             failsafe_timeout_s=failsafe_timeout_s,
             max_plant_step_s=max_plant_step_s,
             seed=scenario.seed if seed is None else seed,
+            autopilot_factory=autopilot_factory(scenario.autopilot),
         )
 
     # ------------------------------------------------------------ contract
@@ -315,7 +322,7 @@ class World:
         )
         self._x = np.array([a.x0 for a in self.airframes], dtype=float)
         self.autopilots = [
-            Autopilot(a.nominal, self._x[i], a.start, self.ground_down_m, self.failsafe_timeout_s)
+            self.autopilot_factory(a.nominal, self._x[i], a.start, self.ground_down_m, self.failsafe_timeout_s)
             for i, a in enumerate(self.airframes)
         ]
         self.t = 0.0

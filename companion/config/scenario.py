@@ -27,6 +27,8 @@ from companion.core.params import HeliParams
 from companion.core.path import PathSpec
 
 SCHEMA = "heliform/scenario/1"
+AUTOPILOTS = ("px4", "ardupilot")  # the SITL's autopilot profiles (companion.mav.autopilots)
+OUTPUTS = ("actuators", "attitude")  # SET_ACTUATOR_CONTROL_TARGET or SET_ATTITUDE_TARGET
 DEFAULT_SCENARIO = CONFIG_DIR / "paper_triangle6.yaml"
 
 
@@ -89,6 +91,8 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     formation: Any = None  # mapping or file name, validated by the ground station
     ground_down_m: float = 0.0
+    autopilot: str = "px4"  # the SITL's autopilot profile (docs/autopilots.md)
+    output: str = "actuators"  # what the companions send: rotor commands or attitude targets
 
     @property
     def sysids(self) -> tuple[int, ...]:
@@ -267,6 +271,10 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         tb.done()
     wind.done()
 
+    autopilot = top.string("autopilot", "px4", choices=AUTOPILOTS)
+    output = top.string("output", "actuators", choices=OUTPUTS)
+    if autopilot == "ardupilot" and output == "actuators":
+        raise top.error("autopilot ardupilot takes no actuator controls (GUIDED flies attitude targets)", "output")
     controller = _controller(top.section("controller", {}))
     formation = top.raw("formation", None)
     if formation is not None and not isinstance(formation, str | dict):
@@ -296,6 +304,8 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         controller=controller,
         formation=formation,
         ground_down_m=ground,
+        autopilot=autopilot,
+        output=output,
     )
 
 

@@ -1,7 +1,9 @@
-"""The actuator mapping of SET_ACTUATOR_CONTROL_TARGET (docs/actuators.md).
+"""The set-points' units on the wire: SET_ACTUATOR_CONTROL_TARGET's
+actuator mapping (docs/actuators.md) and SET_ATTITUDE_TARGET's normalized
+thrust (docs/autopilots.md).
 
-Shared by the companion (which encodes its four rotor commands) and the
-simulated vehicle (which decodes them): one definition of the wire's units.
+Shared by the companion (which encodes its set-points) and the simulated
+vehicle (which decodes them): one definition of the wire's units.
 """
 
 from __future__ import annotations
@@ -9,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from companion.core.params import HeliParams
+from companion.mav.protocol import euler_to_quaternion
 
 
 def controls_to_input(controls, params: HeliParams) -> tuple[np.ndarray, bool]:
@@ -47,3 +50,20 @@ def input_to_controls(u: np.ndarray, params: HeliParams) -> np.ndarray:
     out[0], out[1], out[2] = n[0], n[1], n[3]
     out[3] = (u[2] - lo[2]) / (hi[2] - lo[2])
     return out
+
+
+def normalized_thrust(main_thrust_n: float, params: HeliParams, hover_thrust: float) -> float:
+    """T_M [N] -> SET_ATTITUDE_TARGET's thrust in [0, 1]: ``hover_thrust``
+    (PX4's MPC_THR_HOVER, ArduPilot's MOT_THST_HOVER) is the nominal hover
+    thrust, and the scale is linear through zero, as both firmwares map it."""
+    return min(max(float(main_thrust_n) / float(params.hover_input[2]) * hover_thrust, 0.0), 1.0)
+
+
+def attitude_target(
+    euler: np.ndarray, rates: np.ndarray, main_thrust_n: float, params: HeliParams, hover_thrust: float
+) -> tuple[list[float], tuple[float, float, float], float]:
+    """SET_ATTITUDE_TARGET's fields: the quaternion (w, x, y, z) of roll,
+    pitch, yaw [rad], the body rates [rad/s] and the normalized thrust."""
+    q = list(euler_to_quaternion(float(euler[0]), float(euler[1]), float(euler[2])))
+    body = (float(rates[0]), float(rates[1]), float(rates[2]))
+    return q, body, normalized_thrust(main_thrust_n, params, hover_thrust)

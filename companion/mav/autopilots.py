@@ -17,6 +17,7 @@ estimates by which both normalize SET_ATTITUDE_TARGET's thrust.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from companion.mav.codec import mav
@@ -45,6 +46,7 @@ class AutopilotProfile:
     offboard_loss_param: str
     offboard_loss_default_s: float
     hover_thrust_param: str
+    hover_thrust_default: float  # the parameter's firmware default (normalized thrust that hovers)
 
     def mode(self, meaning: str) -> int:
         return self.modes[meaning]
@@ -58,6 +60,32 @@ class AutopilotProfile:
 
     def mode_name(self, custom_mode: int) -> str:
         return self.names.get(custom_mode, f"Mode({custom_mode})")
+
+    def custom_mode_named(self, name: str) -> int:
+        """The custom mode a ground station shows as ``name`` (KeyError if none)."""
+        for mode, n in self.names.items():
+            if n == name:
+                return mode
+        raise KeyError(name)
+
+    def set_mode_params(self, custom_mode: int) -> tuple[int, int]:
+        """MAV_CMD_DO_SET_MODE's param2 and param3 for a custom mode: PX4
+        takes the main mode and the sub-mode apart (as QGroundControl and
+        MAVSDK send them), ArduPilot the mode number in param2."""
+        if self.autopilot == mav.MAV_AUTOPILOT_PX4:
+            return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        return custom_mode, 0
+
+    def custom_mode_of(self, param2: float, param3: float) -> int | None:
+        """The custom mode a MAV_CMD_DO_SET_MODE asks for (None: not a number).
+        PX4: a main mode in param2 (0..255) and its sub-mode in param3; a
+        larger param2 is taken as an already packed custom_mode."""
+        if not (math.isfinite(param2) and math.isfinite(param3)) or param2 < 0 or param3 < 0:
+            return None
+        p2, p3 = int(param2), int(param3)
+        if self.autopilot == mav.MAV_AUTOPILOT_PX4 and p2 <= 0xFF:
+            return px4_mode(p2, p3 if p2 == _PX4_MAIN["AUTO"] else 0)
+        return p2
 
 
 _PX4_MAIN = {"MANUAL": 1, "ALTCTL": 2, "POSCTL": 3, "AUTO": 4, "ACRO": 5, "OFFBOARD": 6, "STABILIZED": 7}
@@ -82,6 +110,7 @@ PX4 = AutopilotProfile(
     offboard_loss_param="COM_OF_LOSS_T",
     offboard_loss_default_s=1.0,
     hover_thrust_param="MPC_THR_HOVER",
+    hover_thrust_default=0.5,
 )
 
 _ACM = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
@@ -98,12 +127,21 @@ ARDUPILOT = AutopilotProfile(
     offboard_loss_param="GUID_TIMEOUT",
     offboard_loss_default_s=3.0,
     hover_thrust_param="MOT_THST_HOVER",
+    hover_thrust_default=0.35,
 )
 
 PROFILES = {p.name: p for p in (PX4, ARDUPILOT)}
 # The SITL's and the companion's default: PX4's OFFBOARD is the one mode of a
 # current autopilot that took the paper's rotor commands as actuator controls.
 DEFAULT_PROFILE = PX4
+
+
+def profile_named(name: str) -> AutopilotProfile:
+    """The profile called ``name`` (px4, ardupilot); ValueError naming the choices."""
+    try:
+        return PROFILES[name]
+    except KeyError:
+        raise ValueError(f"autopilot {name!r}: must be one of {', '.join(PROFILES)}") from None
 
 
 def profile_of(autopilot: int) -> AutopilotProfile | None:

@@ -8,11 +8,15 @@ new step arrives (ATTITUDE + LOCAL_POSITION_NED with the same time stamp):
    arrived (for as long as that leader is alive), so a whole flight is
    deterministic;
 3. one control step (``control_step``): the leaders forecast over the
-   horizon, one controller update, and SET_ACTUATOR_CONTROL_TARGET stamped
-   with the state's time -- never a command without a fresh state.
+   horizon, one controller update, and its set-point stamped with the
+   state's time -- never a command without a fresh state: the rotor
+   commands (SET_ACTUATOR_CONTROL_TARGET, ``output = "actuators"``) or the
+   attitude, body rates and thrust the controller plans (SET_ATTITUDE_TARGET,
+   ``output = "attitude"``, for autopilots without the actuator message).
 
 Around it: roles, holds and faults (``supervisor``), status at 5 Hz of the
-vehicle's clock (``status``), the takeover (arm, OFFBOARD, with retries).
+vehicle's clock (``status``), the takeover when told to (arm, OFFBOARD in
+the autopilot's own numbers, with retries).
 The sockets are opened by the caller (``open_sockets``) and handed in; the
 kernels are loaded before ``run`` (``readiness.Loading`` answers meanwhile).
 """
@@ -29,8 +33,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.config.scenario import Scenario
+from companion.core.dynamics import hover_trim
 from companion.core.formation import TRACK
 from companion.core.path import VirtualLeader
+from companion.mav.autopilots import OFFBOARD, profile_named
 from companion.mav.codec import Codec, mav
 from companion.mav.link import Address, AddressError, Link, open_link, udp_socket
 from companion.mav.protocol import (
@@ -68,6 +74,18 @@ class CompanionOptions:
     initial_role: Role | None = None
     known_sysids: tuple[int, ...] = ()
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
+    arm: bool = False  # arm the vehicle for the takeover (--arm)
+    take_control: bool = False  # ask for the autopilot's offboard mode (--take-control)
+    output: str = "actuators"  # or "attitude": SET_ATTITUDE_TARGET from the controller's plan
+    autopilot: str | None = None  # the firmware (px4, ardupilot); None: from its HEARTBEAT
+
+
+# Attitude output: the plan's state this far ahead is the set-point. The
+# autopilot's attitude loop follows a set-point with a lag of about 1/P
+# (PX4 MC_ROLL_P 6.5: 0.15 s); a set-point that far along the plan makes
+# the attitude flown the one the controller planned for now.
+ATTITUDE_LOOKAHEAD_S = 0.15
+HOVER_THRUST_RETRY_S = 1.0  # wall seconds between reads of the hover-thrust parameter
 
 
 def open_sockets(options: CompanionOptions) -> tuple[Link, socket.socket]:
@@ -114,11 +132,16 @@ class Companion:
         self.params = sc.params
         self.period = 1.0 / sc.control_rate_hz
         self.codec = Codec(o.sysid, COMPANION_COMPID, o.signing)
-        self.vehicle = VehicleLink(vehicle_link, o.sysid, self.codec)
+        if o.output not in ("actuators", "attitude"):
+            raise ValueError(f"output {o.output!r}: must be actuators or attitude")
+        profile = profile_named(o.autopilot) if o.autopilot is not None else None
+        self.vehicle = VehicleLink(vehicle_link, o.sysid, self.codec, profile)
+        self._next_param_read = 0.0
         self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period)
         path = VirtualLeader(sc.path) if sc.path is not None else None
         known = set(o.known_sysids or sc.sysids)
         self.sup = Supervisor(o.sysid, known, path is not None, o.residual_limit)
+        self.sup.may_arm, self.sup.may_take_control = o.arm, o.take_control
         self.net.known = known  # a peer heard publishing its state may lead
         self.step = ControlStep(sc.params, sc.controller, self.period, path, o.leader_timeout_s)
         self.loop = LoopStats([], [])
@@ -173,12 +196,12 @@ class Companion:
         inputs = step.leader_inputs(v.t, self.net.peers)
         if inputs is None:
             sup.leaders_missing(v.t, self.net.peers)
-            v.command(step.u_trim, stamp_ms, self.params)
+            self._send(step.u_trim, stamp_ms, planned=False)
             return  # unsolved: solved again if its leader data still comes
         self.solved_ms = stamp_ms
         if sup.in_hold():
             if not sup.may_solve(v.t):
-                v.command(step.u_trim, stamp_ms, self.params)
+                self._send(step.u_trim, stamp_ms, planned=False)
                 return
             step.reset()
             sup.rejoin()
@@ -187,13 +210,42 @@ class Companion:
             step.reset()
             sup.crashed(v.t, result.error)
         elif sup.solved(v.t, result.stats.ok, result.stats.f_norm):
-            v.command(result.u, stamp_ms, self.params)
+            self._send(result.u, stamp_ms, planned=True)
             step.track_error(v.t, v.x, inputs)
             self._timing(result.stats.solve_time_s)
             return
         else:
             step.reset()
-        v.command(step.u_trim, stamp_ms, self.params)
+        self._send(step.u_trim, stamp_ms, planned=False)
+
+    def _send(self, u: np.ndarray, stamp_ms: int, planned: bool) -> None:
+        """The step's set-point: the rotor command ``u``, or (attitude
+        output) the attitude and body rates of the controller's plan
+        ``ATTITUDE_LOOKAHEAD_S`` ahead with ``u``'s main thrust. Without a
+        plan (``planned`` False: a hold, a failed or skipped solve) the
+        hover trim's attitude at the heading flown, no rotation."""
+        v = self.vehicle
+        if self.o.output == "actuators":
+            v.command(u, stamp_ms, self.params)
+            return
+        x = self._planned_state() if planned else None
+        if x is None:
+            x = hover_trim(self.params, float(v.x[8])).state.copy()
+            x[8] = v.x[8]
+        v.attitude(stamp_ms, x[6:9], x[9:12], float(u[2]), self.params)
+
+    def _planned_state(self) -> np.ndarray | None:
+        """The controller's predicted state ``ATTITUDE_LOOKAHEAD_S`` ahead:
+        its last rollout over the horizon (Eq. (18)), between its nodes."""
+        ctrl = self.step.controller
+        xs = ctrl.predicted_states
+        dtau = ctrl.horizon_dt
+        if not (dtau > 0 and np.all(np.isfinite(xs))):
+            return None
+        s = min(ATTITUDE_LOOKAHEAD_S / dtau, xs.shape[0] - 1.0)
+        i = min(int(s), xs.shape[0] - 2)
+        f = s - i
+        return xs[i] + f * (xs[i + 1] - xs[i])
 
     # ------------------------------------------------------------ steps of the loop
 
@@ -286,9 +338,14 @@ class Companion:
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
         if v.x is not None and v.alive(now, self.o.vehicle_timeout_s):
-            mode = sup.mode_request(now, v.mode, v.armed, net.peers)
+            mode = sup.mode_request(now, v.meaning(), v.armed, net.peers)
             if mode is not None:
+                if mode == OFFBOARD and not v.armed:
+                    v.arm()  # only asked for when told to arm (Supervisor.may_arm)
                 v.request_mode(mode)
+            if self.o.output == "attitude" and v.hover_thrust is None and now >= self._next_param_read:
+                self._next_param_read = now + HOVER_THRUST_RETRY_S
+                v.request_hover_thrust()
         self._report(now)
         self._texts()
 

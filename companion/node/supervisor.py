@@ -16,6 +16,13 @@ States (``cstate`` in the status report, ``companion.mav.protocol``):
   residual, or an exception): hover-hold, the controller reset, and a
   rejoin after ``REINIT_HOLD_S`` of simulated time;
 * ``VEHICLE_LOST`` -- no state from the vehicle: reported, retried.
+
+Modes are asked for by what they mean (``companion.mav.autopilots``:
+OFFBOARD, HOLD), and the vehicle link says them in its firmware's numbers.
+The companion arms only if told (``may_arm``) and takes control, i.e. asks
+for OFFBOARD, only if told (``may_take_control``); on a fault it asks for
+the autopilot's own position hold while the vehicle flies its set-points
+(in OFFBOARD), never a manual or acro mode.
 """
 
 from __future__ import annotations
@@ -26,13 +33,12 @@ from collections.abc import Collection
 from dataclasses import dataclass, field
 
 from companion.core.formation import TRACK
+from companion.mav.autopilots import HOLD, OFFBOARD
 from companion.mav.codec import mav
 from companion.mav.protocol import (
     FLYING,
     HOLD_LEADER_LOST,
     HOLD_REINIT,
-    HOVER_HOLD,
-    OFFBOARD,
     STATE_NAMES,
     VEHICLE_LOST,
     WAITING,
@@ -41,6 +47,7 @@ from companion.mav.protocol import (
     validate_role,
 )
 
+HOVER_HOLD = HOLD  # the name this module had for it
 REINIT_HOLD_S = 0.5  # simulated seconds in hover-hold after a failed solve
 MODE_RETRY_S = 0.5  # wall seconds between mode requests the vehicle has not confirmed
 
@@ -71,8 +78,10 @@ class Supervisor:
     pending_role: Role | None = None
     state: int = WAITING
     hold_since_t: float = -math.inf
-    want_mode: int = OFFBOARD
+    want_mode: str = OFFBOARD
     last_request: float = -math.inf
+    may_arm: bool = False  # --arm: arm the vehicle for the takeover
+    may_take_control: bool = False  # --take-control: ask for OFFBOARD
     counters: Counter = field(default_factory=Counter)
     texts: list[tuple[int, str]] = field(default_factory=list)
 
@@ -188,7 +197,7 @@ class Supervisor:
         if self.state != why:
             self.state = why
             self.hold_since_t = t
-            self.want_mode = HOVER_HOLD
+            self.want_mode = HOLD
             self.last_request = -math.inf
             self.counters["holds"] += 1
             self.texts.append((mav.MAV_SEVERITY_WARNING, STATE_NAMES[why]))
@@ -207,17 +216,25 @@ class Supervisor:
             self.state = FLYING if self.role is not None else WAITING
             self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
 
-    def mode_request(self, now: float, mode: int, armed: bool, heard: Collection[int]) -> int | None:
+    def mode_request(self, now: float, mode: str | None, armed: bool, heard: Collection[int]) -> str | None:
         """The mode to ask the vehicle for now (wall time ``now``; retried
-        every ``MODE_RETRY_S`` until the vehicle reports it), or None. No
-        takeover (OFFBOARD) before every leader's state has come in once."""
+        every ``MODE_RETRY_S`` until the vehicle reports it), or None.
+        ``mode`` is what the vehicle's mode means (None: a mode of no
+        meaning here, or not known). No takeover (OFFBOARD) unless told to,
+        nor before every leader's state has come in once; unarmed, only if
+        told to arm (else it waits for someone to arm it). A hold is asked
+        for only while the vehicle flies this companion's set-points."""
         if self.role is None:
             return None
-        have_leaders = all(s in heard for s in self.role.leaders)
-        if self.want_mode == OFFBOARD and not have_leaders:
-            return None
-        if mode == self.want_mode and (armed or self.want_mode != OFFBOARD):
-            return None
+        if self.want_mode == OFFBOARD:
+            if not self.may_take_control or not all(s in heard for s in self.role.leaders):
+                return None
+            if mode == OFFBOARD and armed:
+                return None
+            if not armed and not self.may_arm:
+                return None
+        elif mode != OFFBOARD:
+            return None  # already in a hold, or flown by someone else: nothing to hand back
         if now - self.last_request <= MODE_RETRY_S:
             return None
         self.last_request = now
@@ -228,4 +245,4 @@ class Supervisor:
         return texts
 
 
-__all__ = ["HOVER_HOLD", "OFFBOARD", "REINIT_HOLD_S", "RoleAnswer", "Supervisor"]
+__all__ = ["HOLD", "HOVER_HOLD", "OFFBOARD", "REINIT_HOLD_S", "RoleAnswer", "Supervisor"]

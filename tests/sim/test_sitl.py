@@ -13,15 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.mavclient import MavClient
+from support.mavclient import OFFBOARD_ARGS, MavClient
 from support.sitl import quiet_scenario, running
 
 from companion.config.scenario import VehicleSpec, load_scenario
 from companion.config.statelog import read_state_log
+from companion.mav.autopilots import PX4
 from companion.mav.codec import mav
 from companion.mav.link import AddressError
 from sim_backend.simulator import SimOptions, Simulator
-from sim_backend.vehicle import HOVER_HOLD, OFFBOARD
+from sim_backend.vehicle import OFFBOARD
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -120,15 +121,19 @@ def test_failsafe_takes_over_and_gives_back(params):
         # own clock passes 0.3 s without a command.
         text = c.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "failsafe" in m.text, timeout=60)
         hb = c.wait_for(lambda m: m.get_type() == "HEARTBEAT", timeout=5)
-        assert hb.custom_mode == HOVER_HOLD and hb.system_status == mav.MAV_STATE_CRITICAL
-        assert "hover-hold" in text.text
+        assert PX4.mode_name(hb.custom_mode) == "POSCTL" and hb.system_status == mav.MAV_STATE_CRITICAL
+        assert "POSCTL" in text.text  # PX4's COM_OBL_RC_ACT default: Position mode
         # Commands resume: offboard again (and a heartbeat says so).
         mark = len(c.log)
         c.fly(lambda t, m: params.hover_input, params, 1.5)
         after = c.log[mark:]
         assert any(m.get_type() == "STATUSTEXT" and "back: offboard" in m.text for m in after)
         beats = [m for m in after if m.get_type() == "HEARTBEAT"]
-        assert beats and beats[-1].custom_mode == OFFBOARD and beats[-1].system_status == mav.MAV_STATE_ACTIVE
+        assert (
+            beats
+            and PX4.mode_name(beats[-1].custom_mode) == "OFFBOARD"
+            and beats[-1].system_status == mav.MAV_STATE_ACTIVE
+        )
         c.close()
     assert sim.vehicles[0].autopilot.counters["failsafe_entries"] == 1
     assert sim.summary()["vehicles"][1]["failsafe_entries"] == 1
@@ -139,7 +144,7 @@ def test_commands_are_acknowledged_and_parameters_listed(params):
         c = MavClient(sim.options.base_port + 1)
         c.send(mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
         hb = c.wait_for(lambda m: m.get_type() == "HEARTBEAT")
-        assert hb.type == mav.MAV_TYPE_HELICOPTER and hb.autopilot == mav.MAV_AUTOPILOT_GENERIC
+        assert hb.type == mav.MAV_TYPE_HELICOPTER and hb.autopilot == mav.MAV_AUTOPILOT_PX4
         assert hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED  # an air start is armed, in hover-hold
         ack = c.command(mav.MAV_CMD_REQUEST_MESSAGE, mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
@@ -150,17 +155,17 @@ def test_commands_are_acknowledged_and_parameters_listed(params):
         odo = c.wait_for(lambda m: m.get_type() == "ODOMETRY")
         assert odo.z == pytest.approx(-10.0, abs=0.1)
         # Offboard without actuator commands streaming is refused, with a reason.
-        assert c.command(mav.MAV_CMD_DO_SET_MODE, 1, OFFBOARD).result == mav.MAV_RESULT_DENIED
+        assert c.command(mav.MAV_CMD_DO_SET_MODE, 1, *OFFBOARD_ARGS).result == mav.MAV_RESULT_DENIED
         c.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "offboard refused" in m.text)
         assert c.command(31999).result == mav.MAV_RESULT_UNSUPPORTED
         c.send(mav.MAVLink_param_request_list_message(1, 1))
         names = set()
         end = time.monotonic() + 5
-        while time.monotonic() < end and len(names) < 6:
+        while time.monotonic() < end and len(names) < 12:
             for m in c.recv(0.2):
                 if m.get_type() == "PARAM_VALUE":
                     names.add(m.param_id)
-        assert {"SIM_MASS_KG", "FS_TIMEOUT_S", "SYSID_THISMAV"} <= names
+        assert {"SIM_MASS_KG", "FS_TIMEOUT_S", "MAV_SYS_ID", "COM_OF_LOSS_T"} <= names
         c.send(mav.MAVLink_timesync_message(0, 12345))
         ts = c.wait_for(lambda m: m.get_type() == "TIMESYNC")
         assert ts.ts1 == 12345 and ts.tc1 > 0

@@ -100,10 +100,18 @@ class Flight:
         self.procs["sitl"] = self._popen("sitl", args + list(extra))
 
     def start_companion(
-        self, sysid: int, group: list[int], *role: str, duration: float | None = None, vehicle: str | None = None
+        self,
+        sysid: int,
+        group: list[int],
+        *role: str,
+        duration: float | None = None,
+        vehicle: str | None = None,
+        take_control: bool = True,
     ) -> None:
         """Companion ``sysid`` on its vehicle (``vehicle``: another link than
-        the SITL's UDP port, e.g. a serial device or a TCP server)."""
+        the SITL's UDP port, e.g. a serial device or a TCP server); with
+        ``take_control`` it arms and switches its vehicle to offboard, as
+        ``heliform-gcs fly`` has it do in SITL."""
         args = [
             PY,
             "-m",
@@ -127,6 +135,8 @@ class Flight:
                 args += ["--network", f"udpout:127.0.0.1:{self.net_port(other)}"]
         if self.lockstep:
             args.append("--lockstep")
+        if take_control:
+            args += ["--arm", "--take-control"]
         if duration is not None:
             args += ["--duration", str(duration)]
         self.procs[f"c{sysid}"] = self._popen(f"companion{sysid}", args)

@@ -10,9 +10,12 @@ from collections.abc import Callable
 import numpy as np
 
 from companion.mav.actuators import input_to_controls
+from companion.mav.autopilots import DEFAULT_PROFILE, OFFBOARD
 from companion.mav.codec import Codec, mav
 from companion.mav.signing import Signing
-from sim_backend.vehicle import OFFBOARD
+
+# The default profile's (PX4's) OFFBOARD, as DO_SET_MODE's param2, param3.
+OFFBOARD_ARGS = DEFAULT_PROFILE.set_mode_params(DEFAULT_PROFILE.mode(OFFBOARD))
 
 
 class MavClient:
@@ -77,7 +80,7 @@ class MavClient:
         self.actuate(u, lpn.time_boot_ms, params)
         assert self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mav.MAV_RESULT_ACCEPTED
         self.actuate(u, lpn.time_boot_ms, params)
-        ack = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, OFFBOARD)
+        ack = self.command(mav.MAV_CMD_DO_SET_MODE, mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, *OFFBOARD_ARGS)
         assert ack.result == mav.MAV_RESULT_ACCEPTED
 
     def fly(

@@ -22,6 +22,7 @@ from pymavlink import mavutil
 from support.flight import free_block
 
 from companion.config.statelog import read_state_log
+from companion.mav.autopilots import PX4
 from companion.mav.codec import Codec
 from groundstation.analysis import read_tlog
 
@@ -171,7 +172,10 @@ def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
     # ... and after the restart the companion takes its vehicle back and its follower rejoins.
     assert first_after(rows, t_restart, 3, "rejoining") < float("inf")
     assert first_after(rows, t_restart, 2, "offboard") < float("inf") or any(
-        m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 2 and m.custom_mode == 2 and w > t_restart + 1
+        m.get_type() == "HEARTBEAT"
+        and m.get_srcSystem() == 2
+        and PX4.mode_name(m.custom_mode) == "OFFBOARD"
+        and w > t_restart + 1
         for w, m in read_tlog(out / "flight.tlog")
     )
     summary = json.loads((out / "summary.json").read_text())
