@@ -176,8 +176,9 @@ class LevelHold:
         loop, p = self.loop, self.loop.params
         g = p.gravity_mps2
         vz = float(x[5])  # NED: positive down
-        self._integral = min(max(self._integral + self.KI * (-vz) * dt, -0.3 * g), 0.3 * g)
-        acc_up = self.KV * (-vz) + self._integral
+        # Climb rate -vz to zero: an upward acceleration against it.
+        self._integral = min(max(self._integral + self.KI * vz * dt, -0.3 * g), 0.3 * g)
+        acc_up = self.KV * vz + self._integral
         tilt = max(math.cos(float(x[6])) * math.cos(float(x[7])), 0.5)
         thrust = loop.hover_thrust * (1.0 + acc_up / g) / tilt
         sp = AttitudeSetpoint(euler_to_quaternion(self.roll_trim, 0.0, self.yaw), (0.0, 0.0, 0.0), thrust)

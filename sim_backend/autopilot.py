@@ -202,7 +202,7 @@ class FirmwareAutopilot(Autopilot):
             self.counters["failsafe_entries"] += 1
             self._text(
                 "warning",
-                f"offboard lost for {self.failsafe_timeout_s:g} s: {fw.profile.mode_name(lost_to)}",
+                f"failsafe: offboard lost for {self.failsafe_timeout_s:g} s, {fw.profile.mode_name(lost_to)}",
             )
         if not self.armed:
             u = np.zeros(NU)

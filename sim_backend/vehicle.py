@@ -291,7 +291,7 @@ class SimVehicle:
             if self._for_me(msg):
                 self.send_to(
                     mav.MAVLink_mission_count_message(
-                        msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0), 0
+                        msg.get_srcSystem(), msg.get_srcComponent(), 0, getattr(msg, "mission_type", 0)
                     ),
                     addr,
                 )
@@ -402,7 +402,7 @@ class SimVehicle:
             result = mav.MAV_MISSION_UNSUPPORTED
             self.counters["missions_refused"] += 1
         self.send_to(
-            mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, kind_of, 0), addr
+            mav.MAVLink_mission_ack_message(msg.get_srcSystem(), msg.get_srcComponent(), result, kind_of), addr
         )
 
     def _ftp_nak(self, msg, addr: tuple[str, int]) -> None:
