@@ -345,13 +345,17 @@ class SimVehicle:
         if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
             self.counters["wrong_target"] += 1
             return
+        # The stamp is the lockstep's answer to a step: a companion stamps
+        # the state's time. Other senders (MAVSDK's Offboard, a script)
+        # stamp their own clock, which the firmwares ignore: a stamp ahead
+        # of the vehicle's clock flies, but answers no step.
         stamp_us = int(msg.time_boot_ms) * 1000
-        if stamp_us > (self.t + MAX_STAMP_AHEAD_S) * 1e6:
-            self.counters["rejected_stamp"] += 1
-            return
-        if stamp_us < self.command_stamp_us:
+        stamped = stamp_us <= (self.t + MAX_STAMP_AHEAD_S) * 1e6
+        if stamped and stamp_us < self.command_stamp_us:
             self.counters["stale_commands"] += 1
             return
+        if not stamped:
+            self.counters["unstamped_setpoints"] += 1
         mask = int(msg.type_mask)
         q = None
         if not mask & IGNORE_ATTITUDE:
@@ -377,7 +381,8 @@ class SimVehicle:
             return
         if thrust is not None and not 0.0 <= thrust <= 1.0:
             self.counters["saturated"] += 1
-        self.command_stamp_us = stamp_us
+        if stamped:
+            self.command_stamp_us = stamp_us
         if not self.firmware.offboard_needs_stream and self.mode != OFFBOARD:
             self.counters["ignored_setpoints"] += 1  # ArduPilot takes attitude targets in GUIDED only
             return
