@@ -367,7 +367,7 @@ def test_helicopter_2_flies_from_the_board(board, prepared, tmp_path, link):
             *("--network", f"udpout:127.0.0.1:{flight.net_port(1)}"),
             *("--network", f"udpout:127.0.0.1:{flight.gcs.getsockname()[1]}"),
             *("--scheme", "l-alpha", "--leader", "1", "--params", ",".join(f"{v:g}" for v in SLOT)),
-            *("--lockstep", "--summary", str(tmp_path / "companion2.json")),
+            *("--lockstep", "--arm", "--take-control", "--summary", str(tmp_path / "companion2.json")),
         ]
         t0 = time.monotonic()
         flight.procs["c2"] = flight._popen("companion2", board_argv(*args))

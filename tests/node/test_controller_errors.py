@@ -54,6 +54,8 @@ def test_controller_exception_holds_reports_and_rejoins(ground):
             network=(parse_address(f"udpout:127.0.0.1:{ground.getsockname()[1]}"),),
             scenario=scenario,
             initial_role=Role(TRACK, (), (0.0, 0.0, 0.0, 0.0)),
+            arm=True,
+            take_control=True,
         )
         companion = Companion(options, *open_sockets(options))
         loop = threading.Thread(target=companion.run, daemon=True)

@@ -14,8 +14,9 @@ from companion.node.supervisor import HOVER_HOLD, OFFBOARD, REINIT_HOLD_S, Super
 BEHIND_1 = Role(L_ALPHA, (1,), (4.0, math.pi, 0.0, 0.0))
 
 
-def follower(sysid: int = 2) -> Supervisor:
-    return Supervisor(sysid, known={1, 2, 3}, have_path=True)
+def follower(sysid: int = 2, told: bool = True) -> Supervisor:
+    """A follower told to arm and take control (as ``heliform-gcs fly`` tells it in SITL), unless ``told`` is False."""
+    return Supervisor(sysid, known={1, 2, 3}, have_path=True, may_arm=told, may_take_control=told)
 
 
 def texts(sup: Supervisor) -> list[str]:
@@ -170,3 +171,28 @@ def test_mode_requests_are_retried_until_the_vehicle_confirms():
     assert sup.mode_request(now=100.6, mode=HOVER_HOLD, armed=True, heard=(1,)) == OFFBOARD
     assert sup.mode_request(now=200.0, mode=OFFBOARD, armed=True, heard=(1,)) is None  # confirmed
     assert sup.mode_request(now=200.0, mode=OFFBOARD, armed=False, heard=(1,)) == OFFBOARD  # disarmed under us
+
+
+def test_without_being_told_it_neither_arms_nor_takes_control():
+    """No --arm, no --take-control: no mode request and no arming, ever;
+    with --take-control alone it switches an armed vehicle only."""
+    sup = follower(told=False)
+    sup.taken(BEHIND_1)
+    for now in (100.0, 200.0, 300.0):
+        assert sup.mode_request(now=now, mode=HOVER_HOLD, armed=True, heard=(1,)) is None
+        assert sup.mode_request(now=now + 1, mode=None, armed=False, heard=(1,)) is None
+    sup.may_take_control = True
+    assert sup.mode_request(now=400.0, mode=HOVER_HOLD, armed=False, heard=(1,)) is None  # nobody armed it
+    assert sup.mode_request(now=401.0, mode=HOVER_HOLD, armed=True, heard=(1,)) == OFFBOARD
+
+
+def test_a_fault_asks_for_the_hold_only_while_flying_offboard():
+    """A hold is handed back to the autopilot's own position hold while the
+    vehicle flies the companion's set-points; a vehicle a pilot has taken
+    (any other mode) is left alone."""
+    sup = follower(told=False)
+    sup.taken(BEHIND_1)
+    sup.leaders_missing(1.0, heard=(1,))
+    assert sup.want_mode == HOVER_HOLD
+    assert sup.mode_request(now=10.0, mode=OFFBOARD, armed=True, heard=(1,)) == HOVER_HOLD
+    assert sup.mode_request(now=20.0, mode=None, armed=True, heard=(1,)) is None  # e.g. the pilot's POSCTL
