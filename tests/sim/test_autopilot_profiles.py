@@ -200,3 +200,19 @@ def test_attitude_loop_tracks_a_tilt_and_hover_thrust_hovers(params):
             world.step(None, 0.01)
         assert world.states[0, 6] == pytest.approx(trim[6] + math.radians(5.0), abs=math.radians(0.3)), name
         assert np.all(np.isfinite(world.states))
+
+
+def test_set_mode_arguments_are_what_pymavlink_sends():
+    """DO_SET_MODE's param2/param3 as pymavlink (MAVProxy) sends them for
+    PX4 (``mavutil.px4_map``: main mode, sub-mode) and for ArduCopter (the
+    mode number), and back to the custom mode the vehicle reports."""
+    for name, (main, sub) in (("OFFBOARD", (6, 0)), ("LOITER", (4, 3)), ("POSCTL", (3, 0)), ("LAND", (4, 6))):
+        mode = PX4.custom_mode_named(name)
+        assert PX4.set_mode_params(mode) == (main, sub)
+        assert mavutil.px4_map[name][1:] == (main, sub)
+        assert PX4.custom_mode_of(main, sub) == mode
+    assert PX4.custom_mode_of(6, 3) == PX4.custom_mode_named("OFFBOARD")  # a sub-mode only under AUTO
+    for name in ("GUIDED", "LOITER", "LAND", "BRAKE"):
+        number = {v: k for k, v in mavutil.mode_mapping_acm.items()}[name]
+        assert ARDUPILOT.set_mode_params(number) == (number, 0) and ARDUPILOT.custom_mode_of(number, 0) == number
+    assert PX4.custom_mode_of(math.nan, 0) is None

@@ -140,7 +140,7 @@ def tlog_parses_to_the_end(path: Path) -> int:
 @pytest.mark.slow
 def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
     """Real time (a dead process has no lockstep to wait for). Bounds: the
-    vehicle's failsafe fires 0.3 s after its last command; the follower
+    vehicle's failsafe fires COM_OF_LOSS_T (1 s, PX4's default) after its last command; the follower
     holds once its leader's data is 0.5 s old (leader_timeout); 0.2 s of
     margin for a loaded 2-core machine."""
     out = tmp_path / "run"
@@ -161,8 +161,8 @@ def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
         for p in processes_of(out):
             os.kill(p, signal.SIGKILL)
     rows = texts(out)
-    # Its vehicle: hover-hold within 0.5 s of the kill.
-    assert first_after(rows, t_kill, 2, "failsafe") - t_kill < 0.5
+    # Its vehicle: PX4's offboard-loss failsafe (Position mode) within 1.2 s of the kill.
+    assert first_after(rows, t_kill, 2, "failsafe") - t_kill < 1.2
     # Its follower holds (and its vehicle with it) ...
     assert first_after(rows, t_kill, 3, "hold: leader lost") - t_kill < 0.7
     # ... the ground station said so ...

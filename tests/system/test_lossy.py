@@ -254,8 +254,8 @@ def test_hover_through_a_lossy_vehicle_link(tmp_path):
     per direction too; bound 0.05 m (settled by 6 s without load, so a
     companion that starts a few seconds late on a busy machine still is). (At 50-60 ms per direction it is lost: the
     controller does not compensate its loop's delay.) The vehicle's
-    failsafe (hover-hold after 0.3 s without a command) must not trip: that
-    takes 30 commands lost in a row, probability 0.1^30 at 10 % loss."""
+    failsafe (its position hold after COM_OF_LOSS_T, 1 s, without a command) must not trip: that
+    takes 100 commands lost in a row, probability 0.1^100 at 10 % loss."""
     imp = Impairment(drop=0.10, delay_s=0.010, jitter_s=0.005, duplicate=0.02, reorder=0.02, reorder_s=0.010)
     pos, vehicle, companion, relay = _hover_through_relay(tmp_path, imp)
     # The link was lossy both ways ...
