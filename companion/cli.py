@@ -199,7 +199,10 @@ def _main(argv: list[str] | None = None) -> int:
     print(
         f"heliform-companion {args.sysid}: vehicle {vehicle}, network {listen}"
         + (f" -> {', '.join(map(str, network))}" if network else "")
-        + (" (lockstep)" if args.lockstep else ""),
+        + (" (lockstep)" if args.lockstep else "")
+        + f"; output {options.output}"
+        + ("; arms" if args.arm else "; never arms")
+        + ("; takes control" if args.take_control else "; waits to be given control"),
         flush=True,
     )
     try:

@@ -137,6 +137,7 @@ class Companion:
         profile = profile_named(o.autopilot) if o.autopilot is not None else None
         self.vehicle = VehicleLink(vehicle_link, o.sysid, self.codec, profile)
         self._next_param_read = 0.0
+        self._told_output = False
         self.net = FormationNetwork(net_sock, self.codec, o.sysid, o.network, self.period)
         path = VirtualLeader(sc.path) if sc.path is not None else None
         known = set(o.known_sysids or sc.sysids)
@@ -343,6 +344,14 @@ class Companion:
                 if mode == OFFBOARD and not v.armed:
                     v.arm()  # only asked for when told to arm (Supervisor.may_arm)
                 v.request_mode(mode)
+            profile = v.profile
+            ignored = profile is not None and self.o.output == "actuators" and not profile.accepts_actuator_controls
+            if ignored and not self._told_output:  # once: the firmware will ignore every rotor command
+                self._told_output = True
+                self.sup.counters["output_not_accepted"] += 1
+                self.sup.texts.append(
+                    (mav.MAV_SEVERITY_WARNING, f"{profile.name} takes no actuator controls: use --output attitude")
+                )
             if self.o.output == "attitude" and v.hover_thrust is None and now >= self._next_param_read:
                 self._next_param_read = now + HOVER_THRUST_RETRY_S
                 v.request_hover_thrust()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -216,3 +217,29 @@ def test_set_mode_arguments_are_what_pymavlink_sends():
         number = {v: k for k, v in mavutil.mode_mapping_acm.items()}[name]
         assert ARDUPILOT.set_mode_params(number) == (number, 0) and ARDUPILOT.custom_mode_of(number, 0) == number
     assert PX4.custom_mode_of(math.nan, 0) is None
+
+
+def test_scenario_keys_name_what_is_wrong(tmp_path):
+    """The ``autopilot`` and ``output`` keys: one message naming the key,
+    also for the one combination no firmware flies (ArduPilot, actuators)."""
+    import yaml
+
+    from companion.config.loader import ConfigError
+    from companion.config.scenario import load_scenario
+
+    base = yaml.safe_load((Path(__file__).resolve().parents[2] / "configs" / "two_helicopters.yaml").read_text())
+    base["helicopter"] = str(Path(__file__).resolve().parents[2] / "configs" / "ikarus_eco.yaml")
+    cases = [
+        ({"autopilot": "betaflight"}, "autopilot: must be one of px4, ardupilot; got 'betaflight'"),
+        ({"output": "rates"}, "output: must be one of actuators, attitude; got 'rates'"),
+        ({"autopilot": "ardupilot"}, "output: autopilot ardupilot takes no actuator controls"),
+    ]
+    for extra, message in cases:
+        path = tmp_path / "s.yaml"
+        path.write_text(yaml.safe_dump({**base, **extra}))
+        with pytest.raises(ConfigError) as info:
+            load_scenario(path)
+        assert message in str(info.value), str(info.value)
+    path.write_text(yaml.safe_dump({**base, "autopilot": "ardupilot", "output": "attitude"}))
+    sc = load_scenario(path)
+    assert (sc.autopilot, sc.output) == ("ardupilot", "attitude")
