@@ -1,6 +1,8 @@
 """``heliform-gcs``: the ground station's command line.
 
     heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N] [--base-port N]
+                     [--speedup X] [--gcs-out ADDR]
+    heliform-gcs campaign SCENARIO --seeds 1-100 [--jobs N] [--out DIR] [--scheduler tcp://HOST:8786]
     heliform-gcs status [--json] [--watch]
     heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
     heliform-gcs reconfigure FORMATION.yaml [--transition S]
@@ -43,6 +45,19 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="N",
         help="vehicle K listens on N+K, companion K on N+140+K (default: 14560, or a free block when that is taken)",
+    )
+    fly.add_argument(
+        "--speedup",
+        type=float,
+        metavar="X",
+        help="lockstep: pace the flight at X times real time (1: watch it live; default: as fast as it goes)",
+    )
+    fly.add_argument(
+        "--gcs-out",
+        default=None,
+        metavar="ADDR",
+        help="a copy of the flight's telemetry for your ground station (default udpout:127.0.0.1:14550, "
+        "where MAVProxy's --master=udpin:127.0.0.1:14550 listens; none: no copy)",
     )
     add_signing_arguments(fly)
 
@@ -198,17 +213,25 @@ def _fly(args) -> int:
 
     signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
-    from groundstation.flight import FlightError, fly, run_folder
+    from groundstation.flight import GCS_OUT_DEFAULT, FlightError, fly, parse_gcs_out, run_folder
     from groundstation.formation import formation_of
 
     scenario = load_scenario(args.scenario)
     formation = formation_of(scenario)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be > 0 (got {args.duration})")
+    if args.speedup is not None:
+        if args.realtime:
+            raise ValueError("--speedup paces a lockstep flight; leave out --realtime (a real-time flight runs at 1x)")
+        if not (math.isfinite(args.speedup) and args.speedup > 0):
+            raise ValueError(f"--speedup must be a number > 0 (got {args.speedup:g})")
+    gcs_out = GCS_OUT_DEFAULT if args.gcs_out is None else args.gcs_out
+    forward = parse_gcs_out(gcs_out)  # a bad address fails here, before anything starts
     out = run_folder(args.out)
+    clock = "real time" if args.realtime else "lockstep" + (f" at {args.speedup:g}x" if args.speedup else "")
+    watch = f"; telemetry also to udpout:{forward[0]}:{forward[1]}" if forward is not None else ""
     print(
-        f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, "
-        f"{'real time' if args.realtime else 'lockstep'}), logs in {out}",
+        f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, {clock}), logs in {out}{watch}",
         flush=True,
     )
     try:
@@ -223,6 +246,8 @@ def _fly(args) -> int:
             signing_key=args.signing_key,
             allow_unsigned_readonly=args.allow_unsigned_readonly,
             base_port=args.base_port,
+            gcs_out=gcs_out,
+            speedup=args.speedup,
         )
     except FlightError as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)

@@ -67,16 +67,39 @@ class TlogWriter:
         self._f.close()
 
 
+GCS_OUT_DEFAULT = "udpout:127.0.0.1:14550"  # where a user's ground station (MAVProxy, QGroundControl) listens
+
+
+def parse_gcs_out(text: str | None) -> tuple[str, int] | None:
+    """``--gcs-out``: a ``udpout:HOST:PORT`` (or ``HOST:PORT``) that gets a
+    copy of the flight's telemetry, or ``none``; AddressError otherwise."""
+    from companion.mav.link import parse_address
+
+    if text is None or text.strip().lower() == "none":
+        return None
+    addr = parse_address(text)
+    if addr.mode != "out":
+        raise AddressError(
+            f"--gcs-out {text}: the flight sends its telemetry there, so it must be udpout:HOST:PORT "
+            "(a ground station listening with udpin:HOST:PORT), or none"
+        )
+    return addr.sockaddr
+
+
 @dataclass
 class GroundLink:
-    """The ground station's socket: receives telemetry and status, sends commands."""
+    """The ground station's socket: receives telemetry and status, sends
+    commands. With ``forward`` every datagram that decodes is copied there
+    as it came (the flight's telemetry for a user's ground station), except
+    what comes from that address itself."""
 
     tlog: TlogWriter | None
-    port: int = 0
+    port: int = 0  # 0: a port the system picks, which is never taken
     signing: Signing | None = None
     # 127.0.0.1 for a flight on this machine; "0.0.0.0" to reach other hosts
     # (a socket bound to loopback cannot send off the machine).
     bind_host: str = "127.0.0.1"
+    forward: tuple[str, int] | None = None
     sock: socket.socket = field(init=False)
     codec: Codec = field(init=False)
 
@@ -84,17 +107,13 @@ class GroundLink:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self.sock.bind((self.bind_host, self.port))
-        except OSError:
-            # The standard port is taken (a MAVProxy, another flight): any port
-            # does, the children are told which.
-            try:
-                self.sock.bind((self.bind_host, 0))
-            except OSError as exc:
-                self.sock.close()
-                raise AddressError(
-                    f"cannot open the ground station's UDP socket on {self.bind_host}: {exc.strerror or exc}"
-                ) from None
+        except OSError as exc:
+            self.sock.close()
+            raise AddressError(
+                f"cannot open the ground station's UDP socket on {self.bind_host}:{self.port}: {exc.strerror or exc}"
+            ) from None
         self.sock.setblocking(False)
+        self.forwarded = 0
         self.port = self.sock.getsockname()[1]
         self.codec = Codec(GCS_SYSID, GCS_COMPID, self.signing)
 
@@ -117,10 +136,16 @@ class GroundLink:
                 return out
             for _ in range(1000):
                 try:
-                    data, _ = self.sock.recvfrom(65535)
+                    data, addr = self.sock.recvfrom(65535)
                 except (BlockingIOError, InterruptedError):
                     break
+                except OSError:  # an ICMP error of an earlier send (nobody at the forward address)
+                    continue
                 msgs = self.codec.decode(data)
+                if msgs and self.forward is not None and addr != self.forward:
+                    with contextlib.suppress(OSError):  # a watcher that is not there costs nothing
+                        self.sock.sendto(data, self.forward)
+                        self.forwarded += 1
                 if self.tlog is not None and msgs:
                     # The frames that decoded, not the datagram: garbage in
                     # the log would end every reader at the first bad record.
@@ -405,6 +430,8 @@ def fly(
     peer_route: Callable[[dict[int, tuple[str, int]]], dict[int, tuple[str, int]]] | None = None,
     base_port: int | None = None,
     say: Callable[[str], None] | None = None,
+    gcs_out: str | None = GCS_OUT_DEFAULT,
+    speedup: float | None = None,
 ) -> dict:
     """Fly and analyse; returns the summary (also written to out_dir).
     With ``signing_key`` (a key file) every process signs and checks.
@@ -414,8 +441,18 @@ def fly(
     ``base_port``: vehicle N listens on base + N, companion N on base + 140
     + N (AddressError when one is taken); by default a free block, the
     standard 14560 when it is free. ``say`` gets the one-line notes (the
-    compile line, companions still loading); default: standard output."""
+    compile line, companions still loading); default: standard output.
+    ``gcs_out``: where a copy of the flight's telemetry goes (a user's
+    ground station; "none" or None: nowhere); the ground station itself
+    listens on a port the system picks. ``speedup``: a lockstep flight
+    paced at that many times real time (None: as fast as it goes)."""
     say = say or (lambda text: print(f"heliform-gcs: {text}", flush=True))
+    forward = parse_gcs_out(gcs_out)
+    if speedup is not None:
+        if realtime:
+            raise FlightError("--speedup paces a lockstep flight; a real-time flight runs at 1x")
+        if not (math.isfinite(speedup) and speedup > 0):
+            raise FlightError(f"--speedup must be a number > 0 (got {speedup:g})")
     duration = float(duration if duration is not None else scenario.duration_s)
     seed = scenario.seed if seed is None else seed
     if base_port is not None:
@@ -454,6 +491,8 @@ def fly(
             base_port if base_port is not None else free_base_port(scenario.sysids),
             say,
             lambda: interrupted,
+            forward,
+            speedup,
         )
     finally:
         signal.signal(signal.SIGINT, old_int)
@@ -477,6 +516,8 @@ def _fly(
     base: int,
     say: Callable[[str], None],
     interrupted: Callable[[], bool],
+    forward: tuple[str, int] | None = None,
+    speedup: float | None = None,
 ) -> dict:
     tlog = TlogWriter(out_dir / "flight.tlog")
     signing = None
@@ -486,7 +527,9 @@ def _fly(
         child_signing = ["--signing-key", str(Path(signing_key).resolve())]
         if allow_unsigned_readonly:
             child_signing.append("--allow-unsigned-readonly")
-    link = GroundLink(tlog, 14550, signing)
+    # On a port the system picks: UDP 14550 stays free for the user's own
+    # ground station, which gets a copy of the telemetry (``forward``).
+    link = GroundLink(tlog, 0, signing, forward=forward)
     py = sys.executable
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     procs: dict[str, subprocess.Popen] = {}
@@ -499,6 +542,8 @@ def _fly(
         "duration_s": duration,
         "clock": "realtime" if realtime else "lockstep",
         "gcs": f"127.0.0.1:{link.port}",
+        "gcs_out": f"{forward[0]}:{forward[1]}" if forward is not None else None,
+        "speedup": speedup,
         "vehicles": {str(s): f"127.0.0.1:{base + s}" for s in scenario.sysids},
         "companions": {str(s): f"{a[0]}:{a[1]}" for s, a in comp_addr.items()},
         "min_separation_m": formation.min_separation_m,
@@ -541,6 +586,8 @@ def _fly(
             *child_signing,
         ]
         sitl += ["--clock", "realtime"] if realtime else ["--clock", "lockstep", "--start-gate"]
+        if speedup is not None:
+            sitl += ["--speedup", repr(float(speedup))]
         spawn("sitl", sitl)
         peer_addr = comp_addr if peer_route is None else peer_route(dict(comp_addr))
         for s in scenario.sysids:
@@ -660,6 +707,8 @@ def _fly(
 
     summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted())
     summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
+    # The copy for a user's ground station: where, and how many datagrams.
+    summary["gcs_out"] = {"address": flight_info["gcs_out"], "datagrams": link.forwarded}
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
@@ -837,11 +886,13 @@ def role_table(roles: dict[int, Role]) -> dict[str, dict]:
 
 
 __all__ = [
+    "GCS_OUT_DEFAULT",
     "FlightError",
     "GroundLink",
     "TlogWriter",
     "assign_roles",
     "fly",
+    "parse_gcs_out",
     "prepare_kernels",
     "role_table",
     "run_folder",

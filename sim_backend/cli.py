@@ -3,6 +3,7 @@
     heliform-sitl                                   # the paper's six, real time
     heliform-sitl --out udpout:127.0.0.1:14550      # ... and telemetry to a ground station
     heliform-sitl my_scenario.yaml --clock lockstep --state-log states.bin
+    heliform-sitl --clock lockstep --speedup 1       # lockstep, paced to real time for a person watching
     heliform-sitl --bench                           # sim-seconds per wall-second for 1..48 vehicles
 
 Vehicle N listens on 127.0.0.1:(14560 + N) for its companion and anyone else.
@@ -13,6 +14,7 @@ from __future__ import annotations
 import argparse
 import errno
 import json
+import math
 import os
 import signal
 import sys
@@ -65,6 +67,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="lockstep: hold simulated time at 0 until every vehicle is in OFFBOARD",
     )
     ap.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        metavar="X",
+        help="lockstep: pace the simulation at X times real time, as ArduPilot's SIM_SPEEDUP (default: unpaced)",
+    )
+    ap.add_argument(
         "--failsafe-timeout",
         type=float,
         default=0.3,
@@ -106,6 +115,11 @@ def _main(argv: list[str] | None = None) -> int:
         from companion.config.scenario import load_scenario
         from sim_backend.simulator import SimOptions, Simulator
 
+        if args.speedup is not None and args.clock != "lockstep":
+            raise ValueError("--speedup paces a lockstep flight: add --clock lockstep")
+        if args.speedup is not None and not (math.isfinite(args.speedup) and args.speedup > 0):
+            raise ValueError(f"--speedup must be a number > 0 (got {args.speedup:g})")
+
         scenario = load_scenario(args.scenario)
         options = SimOptions(
             clock=args.clock,
@@ -118,6 +132,7 @@ def _main(argv: list[str] | None = None) -> int:
             seed=args.seed,
             state_log=args.state_log,
             signing=signing_from_args(args),
+            speedup=args.speedup,
         )
     except (ConfigError, AddressError, ValueError) as exc:
         print(f"heliform-sitl: {exc}", file=sys.stderr)
@@ -145,6 +160,7 @@ def _main(argv: list[str] | None = None) -> int:
     ports = ", ".join(f"{s}: {args.bind}:{p}" for s, p in sim.ports().items())
     print(
         f"heliform-sitl: {scenario.name}; {len(sim.vehicles)} vehicles ({ports}); clock {args.clock}"
+        + (f" at {args.speedup:g}x real time" if args.speedup is not None else "")
         + (f"; telemetry to {', '.join(map(str, outs))}" if outs else ""),
         flush=True,
     )

@@ -65,10 +65,19 @@ class SimOptions:
     state_log: str | None = None
     max_plant_step_s: float = 0.002
     signing: Signing | None = None  # MAVLink 2 signing on every vehicle (docs/security.md)
+    # Lockstep paced at this many times real time, as ArduPilot's SIM_SPEEDUP
+    # paces its SITL (None: as fast as the companions answer). The pacing only
+    # waits: a step's numbers are those of an unpaced flight.
+    speedup: float | None = None
 
     def __post_init__(self) -> None:
         if self.clock not in ("lockstep", "realtime"):
             raise ValueError(f"clock must be lockstep or realtime, got {self.clock!r}")
+        if self.speedup is not None:
+            if self.clock != "lockstep":
+                raise ValueError("speedup paces a lockstep clock; a real-time clock runs at 1x")
+            if not (math.isfinite(self.speedup) and self.speedup > 0):
+                raise ValueError(f"speedup must be a number > 0, got {self.speedup!r}")
         if not 0 < self.base_port < 65536 - 250:
             raise ValueError(f"base port {self.base_port} leaves no room for the vehicles' ports")
 
@@ -109,6 +118,7 @@ class Simulator:
         self._gate_open = not (opts.start_gate and opts.clock == "lockstep")
         self.wall_start = time.monotonic()
         self.wall_flying = 0.0  # wall seconds spent after the start gate opened
+        self._pace_origin: float | None = None  # paced lockstep (speedup): wall time of step 0
 
     @property
     def t(self) -> float:
@@ -201,6 +211,26 @@ class Simulator:
             self._pump(self.dt)  # hold t = 0: telemetry keeps flowing at ~the control rate
             return
         self._physics()
+        if self.options.speedup is not None:
+            self._pace()
+
+    # Paced lockstep: this far behind its pace (wall s), a flight takes the
+    # new pace from where it is instead of racing to catch up.
+    PACE_SLIP_S = 0.5
+
+    def _pace(self) -> None:
+        """Wait (handling what arrives) until this step's wall time at the pace."""
+        period = self.dt / self.options.speedup
+        if self._pace_origin is None:
+            self._pace_origin = time.monotonic() - self.step_index * period
+        target = self._pace_origin + self.step_index * period
+        now = time.monotonic()
+        if now > target + self.PACE_SLIP_S:
+            self.counters["pace_slips"] += 1
+            self._pace_origin = now - self.step_index * period
+            return
+        while (remaining := target - time.monotonic()) > 0:
+            self._pump(remaining)
 
     def _realtime_step(self) -> None:
         now = time.monotonic()
@@ -225,6 +255,7 @@ class Simulator:
         self.wall_start = time.monotonic()
         self._gate_wall = self.wall_start if self._gate_open else None
         self._rt_origin = time.monotonic() - self.t
+        self._pace_origin = None  # paced lockstep: set at the first step flown
         realtime = self.options.clock == "realtime"
         if realtime:
             for v in self.vehicles:
@@ -263,6 +294,8 @@ class Simulator:
             "sim_time_s": self.t,
             "wall_time_s": wall,
             "sim_to_wall": self.t / flying if flying > 0 else math.nan,
+            "flying_wall_s": flying,
+            "speedup": self.options.speedup,
             "steps": self.step_index,
             "cpu_s": time.process_time(),
             "counters": dict(self.counters),
