@@ -40,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fly.add_argument("--no-plots", action="store_true", help="no trajectories.png and errors.png after the flight")
     fly.add_argument(
         "--base-port",
         type=int,
@@ -60,6 +61,29 @@ def build_parser() -> argparse.ArgumentParser:
         "where MAVProxy's --master=udpin:127.0.0.1:14550 listens; none: no copy)",
     )
     add_signing_arguments(fly)
+
+    cp = sub.add_parser("campaign", help="fly many seeded flights of a scenario and tabulate them")
+    cp.add_argument("scenario", help="scenario YAML (its campaign: key bounds the start offsets; docs/campaigns.md)")
+    cp.add_argument("--seeds", required=True, metavar="A-B", help="the seeds: 1-100, 7, or 1,5,10-12")
+    cp.add_argument("--jobs", type=int, default=1, metavar="N", help="flights side by side on this machine (default 1)")
+    cp.add_argument(
+        "--out", metavar="DIR", help="the campaign's folder (default campaigns/SCENARIO; the same folder resumes)"
+    )
+    cp.add_argument("--duration", type=float, metavar="S", help="simulated seconds a flight (default: the scenario's)")
+    cp.add_argument(
+        "--base-port",
+        type=int,
+        metavar="N",
+        help="the first flight's port block (vehicle K on N+K, companion K on N+140+K); the next ones follow it "
+        "(default: free blocks)",
+    )
+    cp.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:8786",
+        help="run the flights on this dask.distributed scheduler's workers instead (pip install 'heliform[campaign]')",
+    )
+    cp.add_argument("--retry-failed", action="store_true", help="fly again the seeds whose row says failed")
+    cp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def flight_args(p):
         p.add_argument("--flight", metavar="DIR", help="the run folder of the flight (default: runs/latest)")
@@ -166,6 +190,20 @@ def _main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "fly":
             return _fly(args)
+        if args.command == "campaign":
+            from groundstation.campaign import run_campaign
+
+            return run_campaign(
+                args.scenario,
+                args.seeds,
+                out=args.out,
+                jobs=args.jobs,
+                duration=args.duration,
+                base_port=args.base_port,
+                scheduler=args.scheduler,
+                retry_failed=args.retry_failed,
+                progress=not args.no_progress,
+            )
         if args.command == "plot":
             return _plot(args.tlog, args.out)
         if args.command == "keygen":
@@ -253,7 +291,7 @@ def _fly(args) -> int:
         print(f"heliform-gcs: {exc}", file=sys.stderr)
         return 1
     print(print_table(summary))
-    status = _plot(str(out / "flight.tlog"), str(out), quiet=True)
+    status = 0 if args.no_plots else _plot(str(out / "flight.tlog"), str(out), quiet=True)
     if summary["interrupted"]:
         print("heliform-gcs: interrupted; every process stopped, logs kept", file=sys.stderr)
         return 130

@@ -70,6 +70,23 @@ class TurbulenceSpec:
 
 
 @dataclass(frozen=True)
+class CampaignSpec:
+    """What a flight campaign (``heliform-gcs campaign``) varies beyond the
+    seed, which already draws the uncertainty and the turbulence: each
+    vehicle's start is moved by up to ``start_offset_m`` along north, east
+    and down (uniform, independently) and turned by up to ``start_yaw_deg``;
+    errors count as converged from ``settle_s`` of simulated time on (None:
+    10 s, or half the flight when it is shorter than 20 s)."""
+
+    start_offset_m: float = 0.0
+    start_yaw_deg: float = 0.0
+    settle_s: float | None = None
+
+    def settle_for(self, duration_s: float) -> float:
+        return self.settle_s if self.settle_s is not None else min(10.0, duration_s / 2)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     file: str
@@ -89,6 +106,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     formation: Any = None  # mapping or file name, validated by the ground station
     ground_down_m: float = 0.0
+    campaign: CampaignSpec = field(default_factory=CampaignSpec)
 
     @property
     def sysids(self) -> tuple[int, ...]:
@@ -276,6 +294,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         # contents are validated there, against the vehicles.
         fp = Path(formation)
         _referenced_file(top, "formation", fp if fp.is_absolute() or fp.exists() else file.parent / fp)
+    campaign = _campaign(top.section("campaign", {}), vehicles, ground, duration)
     top.done()
     return Scenario(
         name=name,
@@ -296,7 +315,28 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         controller=controller,
         formation=formation,
         ground_down_m=ground,
+        campaign=campaign,
     )
+
+
+def _campaign(s: Section, vehicles: list[VehicleSpec], ground: float, duration: float) -> CampaignSpec:
+    spec = CampaignSpec(
+        s.number("start_offset_m", 0.0, minimum=0.0, maximum=10.0),
+        s.number("start_yaw_deg", 0.0, minimum=0.0, maximum=180.0),
+        s.number("settle_s", minimum=0.0) if s.has("settle_s") else None,
+    )
+    s.done()
+    if spec.settle_s is not None and spec.settle_s >= duration:
+        raise s.error(f"must be before the end of the flight (duration_s {duration:g})", "settle_s")
+    for v in vehicles:
+        # An offset must never start an air start in (or under) the ground.
+        if v.start == "air" and v.down_m + spec.start_offset_m >= ground:
+            raise s.error(
+                f"vehicle {v.sysid} at down_m {v.down_m:g} could start at or below the ground "
+                f"(ground_down_m {ground:g})",
+                "start_offset_m",
+            )
+    return spec
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:

@@ -21,9 +21,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def _run(tmp_path: Path, name: str, speedup: float | None) -> tuple[dict, np.ndarray]:
     scenario = load_scenario(ROOT / "configs" / "two_helicopters.yaml")
     log = tmp_path / f"{name}.bin"
-    sim = Simulator(
-        scenario, SimOptions(clock="lockstep", base_port=free_block(), speedup=speedup, state_log=str(log))
-    )
+    sim = Simulator(scenario, SimOptions(clock="lockstep", base_port=free_block(), speedup=speedup, state_log=str(log)))
     try:
         summary = sim.run(2.0)
     finally:
