@@ -49,3 +49,10 @@ wind:
   gust: {start_s: 20, end_s: 30, force_n: [0.0, 1.0, 0.0], ramp_s: 1.0, targets: followers}
   # Light turbulence on everyone (chosen): 0.1 N standard deviation, 2 s correlation.
   turbulence: {std_n: 0.1, time_constant_s: 2.0, targets: all}
+
+# What `heliform-gcs campaign` varies beyond the seed (which draws the
+# uncertainty and the turbulence): each start moved by up to 0.3 m along
+# north, east and down and turned by up to 5 deg (chosen); errors count from
+# 10 s on, when the initial formation error has converged. A single flight
+# (`heliform-gcs fly`) starts where the vehicles above say.
+campaign: {start_offset_m: 0.3, start_yaw_deg: 5, settle_s: 10}

@@ -756,6 +756,14 @@ def plot_distributions(rows: list[dict], path: Path, name: str) -> Path:
         v = [r[key] for r in ok if r.get(key) is not None]
         if v:
             ax.hist(v, bins=min(30, max(5, len(v) // 3)), color="tab:blue", alpha=0.8)
+        else:
+            ax.text(
+                0.5,
+                0.5,
+                "no gust in this scenario" if key == "gust_peak_m" else "no values",
+                ha="center",
+                transform=ax.transAxes,
+            )
         if key == "min_distance_m" and ok[0].get("min_separation_m") is not None:
             ax.axvline(ok[0]["min_separation_m"], color="tab:red", ls="--", label="minimum separation")
             ax.legend(fontsize=8)
