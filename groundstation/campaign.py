@@ -672,13 +672,28 @@ def write_csv(path: Path, rows: list[dict]) -> Path:
     return path
 
 
+def table_rows(rows: list[dict]) -> list[tuple[str, str, str]]:
+    """The distribution table's lines: the worst follower's quantities, then
+    each follower's RMS error after settling (``rms_m.N``)."""
+    followers = sorted({k for r in rows for k in (r.get("followers") or {})}, key=int)
+    per = [(f"rms_m.{s}", f"RMS error after settling, follower {s} [m]", "{:.3f}") for s in followers]
+    return [*TABLE[:1], *per, *TABLE[1:]]
+
+
+def _value(row: dict, key: str):
+    if "." in key:
+        name, s = key.split(".")
+        return ((row.get("followers") or {}).get(s) or {}).get(name)
+    return row.get(key)
+
+
 def distribution(rows: list[dict]) -> dict:
     """Per table quantity over the flights that ended well: count, mean,
     standard deviation, min, median, 95th percentile, max; and the counts."""
     ok = [r for r in rows if r.get("status") == "ok"]
     out: dict = {"flights": len(rows), "ok": len(ok), "failed": len(rows) - len(ok), "quantities": {}}
-    for key, _, _ in TABLE:
-        v = np.array([r[key] for r in ok if r.get(key) is not None], dtype=float)
+    for key, _, _ in table_rows(rows):
+        v = np.array([_value(r, key) for r in ok if _value(r, key) is not None], dtype=float)
         if v.size == 0:
             out["quantities"][key] = {"n": 0}
             continue
@@ -705,14 +720,20 @@ def _cells(stats: dict, key: str, fmt: str) -> list[str]:
     return [fmt.format(q[c]) if q.get("n") else "-" for c in STAT_COLUMNS]
 
 
+def _table_of(stats: dict) -> list[tuple[str, str, str]]:
+    followers = sorted((k.split(".")[1] for k in stats["quantities"] if k.startswith("rms_m.")), key=int)
+    return table_rows([{"followers": {s: {} for s in followers}}])
+
+
 def format_table(stats: dict, name: str) -> str:
     lines = [
         f"campaign of {name}: {stats['flights']} flights, {stats['ok']} ended well, {stats['failed']} failed; "
         f"{stats['with_holds']} with holds, {stats['below_min_separation']} closer than the minimum separation"
     ]
-    width = max(len(h) for _, h, _ in TABLE)
+    table = _table_of(stats)
+    width = max(len(h) for _, h, _ in table)
     lines.append(f"{'':{width}} " + " ".join(f"{c:>8}" for c in STAT_COLUMNS))
-    for key, heading, fmt in TABLE:
+    for key, heading, fmt in table:
         lines.append(f"{heading:{width}} " + " ".join(f"{c:>8}" for c in _cells(stats, key, fmt)))
     return "\n".join(lines)
 
@@ -722,7 +743,7 @@ def markdown_table(stats: dict) -> str:
         "| quantity | " + " | ".join(STAT_COLUMNS) + " |",
         "| --- |" + " ---: |" * len(STAT_COLUMNS),
     ]
-    for key, heading, fmt in TABLE:
+    for key, heading, fmt in _table_of(stats):
         lines.append(f"| {heading} | " + " | ".join(_cells(stats, key, fmt)) + " |")
     lines.append("")
     lines.append(

@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from support.flight import write_scenario
 
@@ -180,6 +181,7 @@ def test_two_flights_side_by_side_then_resume_flies_nothing(tmp_path):
     stats = json.loads((out / "summary.json").read_text())
     assert stats["ok"] == 2 and stats["quantities"]["rms_m"]["n"] == 2
     assert stats["quantities"]["rms_m"]["max"] == max(r["rms_m"] for r in rows)
+    assert stats["quantities"]["rms_m.2"]["median"] == pytest.approx(np.median([r["rms_m"] for r in rows]), rel=1e-12)
     assert "RMS error after settling" in res.stdout
     # A flight's folder flies again on its own: its scenario is complete.
     flown = load_scenario(out / "flights" / "seed-1" / "scenario.yaml")
