@@ -3,11 +3,15 @@ a failed flight as a row, the same flights on a dask cluster."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -197,6 +201,47 @@ def test_two_flights_side_by_side_then_resume_flies_nothing(tmp_path):
     assert (out / "rows.jsonl").read_text() == "".join(
         json.dumps(r) + "\n" for r in sorted(_rows_from(before), key=lambda r: r["seed"])
     )
+
+
+def test_ctrl_c_stops_the_flight_in_order_and_writes_no_row(tmp_path):
+    """SIGINT to a campaign while its flight flies: exit 130, every process
+    of the flight ended (the simulator's and the companions' pids in its
+    flight.json), no row for the unfinished flight, so the same command
+    flies it again."""
+    scenario = _scenario(tmp_path)
+    out = tmp_path / "campaign"
+    proc = subprocess.Popen(
+        [*GCS, "campaign", str(scenario), "--seeds", "1", "--duration", "60", "--out", str(out), "--no-progress"],
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    info_path = out / "flights" / "seed-1" / "flight.json"
+    try:
+        # Until the flight flies (its state in flight.json) or the campaign ends.
+        while proc.poll() is None:
+            with contextlib.suppress(OSError, ValueError):
+                if json.loads(info_path.read_text())["state"] == "flying":
+                    break
+            time.sleep(0.2)
+        assert proc.poll() is None, proc.communicate()[0]
+        proc.send_signal(signal.SIGINT)
+        text, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, text
+    assert "stopped; 0 of 1 flights have rows; the same command goes on" in text
+    assert not (out / "rows.jsonl").exists() or (out / "rows.jsonl").read_text() == ""
+    info = json.loads(info_path.read_text())
+    assert info["state"] == "over"
+    alive = []
+    for name, pid in info["pids"].items():  # the ground station, the simulator, each companion
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, 0)
+            alive.append(name)
+    assert alive == []
 
 
 def _rows_from(text: str) -> list[dict]:
