@@ -177,10 +177,11 @@ def fly_one(spec: FlightSpec, register: Callable[[subprocess.Popen | None], None
                 continue  # someone took a port of the block meanwhile: another block
             break
         row["base_port"] = base
-        if code == 130 or code < 0:
+        if code == 130 or code < 0:  # stopped by the campaign: no row, a later run flies it again
             row["status"] = "interrupted"
             row["failure"] = "interrupted"
-        elif code != 0:
+            return row
+        if code != 0:
             row["failure"] = f"heliform-gcs fly exited with code {code}: {_tail(out / 'fly.log')}"
         row.update(flight_metrics(spec, out))
         if code == 0 and row.get("failure") is None:
