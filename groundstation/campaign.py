@@ -765,6 +765,7 @@ def plot_distributions(rows: list[dict], path: Path, name: str) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     fig, axes = plt.subplots(2, 3, figsize=(13, 7))
     panels = [
@@ -791,6 +792,7 @@ def plot_distributions(rows: list[dict], path: Path, name: str) -> Path:
             ax.legend(fontsize=8)
         ax.set_xlabel(label, fontsize=9)
         ax.set_ylabel("flights")
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     ax = axes.flat[5]
     followers = sorted({k for r in ok for k in (r.get("followers") or {})}, key=int)
     data = [
