@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 import time
 from collections import Counter, deque
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -246,6 +246,7 @@ class World:
         fleet: FleetSpec | None = None,
         sysids: Sequence[int] | None = None,
         home: tuple[float, float, float] = (53.5232, -113.5263, 668.0),
+        autopilot_factory: Callable[..., Autopilot] | None = None,
     ) -> None:
         if not airframes:
             raise ValueError("a world needs at least one airframe")
@@ -267,6 +268,9 @@ class World:
         self.sysids = tuple(sysids) if sysids is not None else tuple(range(1, self.n + 1))
         self.home = home
         self.sensors: Sensors | None = None
+        # What flies each helicopter: this module's Autopilot, or a firmware
+        # profile's (sim_backend.autopilot), built anew on every reset.
+        self.autopilot_factory = autopilot_factory or Autopilot
         self._k = np.empty((6, NX))
         self._substeps: dict[float, int] = {}
         self.reset(seed)
@@ -279,8 +283,10 @@ class World:
         failsafe_timeout_s: float = 0.3,
         max_plant_step_s: float = 0.002,
     ) -> World:
-        """The scenario's helicopters (in its order), wind and ground; ``seed``
-        overrides the scenario's."""
+        """The scenario's helicopters (in its order), wind and ground, flown by
+        its autopilot profile; ``seed`` overrides the scenario's."""
+        from sim_backend.autopilot import autopilot_factory
+
         sysids = scenario.sysids
         gusty = scenario.targets(scenario.gust.targets) if scenario.gust else ()
         turbulent = scenario.targets(scenario.turbulence.targets)
@@ -308,6 +314,7 @@ class World:
             fleet=scenario.fleet,
             sysids=sysids,
             home=scenario.home,
+            autopilot_factory=autopilot_factory(scenario.autopilot),
         )
 
     # ------------------------------------------------------------ contract
@@ -335,7 +342,7 @@ class World:
         )
         self._x = np.array([a.x0 for a in self.airframes], dtype=float)
         self.autopilots = [
-            Autopilot(a.nominal, self._x[i], a.start, self.ground_down_m, self.failsafe_timeout_s)
+            self.autopilot_factory(a.nominal, self._x[i], a.start, self.ground_down_m, self.failsafe_timeout_s)
             for i, a in enumerate(self.airframes)
         ]
         self.t = 0.0

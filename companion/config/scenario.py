@@ -28,6 +28,8 @@ from companion.core.params import HeliParams
 from companion.core.path import PathSpec
 
 SCHEMA = "heliform/scenario/1"
+AUTOPILOTS = ("px4", "ardupilot")  # the SITL's autopilot profiles (companion.mav.autopilots)
+OUTPUTS = ("actuators", "attitude")  # SET_ACTUATOR_CONTROL_TARGET or SET_ATTITUDE_TARGET
 DEFAULT_SCENARIO = CONFIG_DIR / "paper_triangle6.yaml"
 
 
@@ -71,6 +73,23 @@ class TurbulenceSpec:
 
 
 @dataclass(frozen=True)
+class CampaignSpec:
+    """What a flight campaign (``heliform-gcs campaign``) varies beyond the
+    seed, which already draws the uncertainty and the turbulence: each
+    vehicle's start is moved by up to ``start_offset_m`` along north, east
+    and down (uniform, independently) and turned by up to ``start_yaw_deg``;
+    errors count as converged from ``settle_s`` of simulated time on (None:
+    10 s, or half the flight when it is shorter than 20 s)."""
+
+    start_offset_m: float = 0.0
+    start_yaw_deg: float = 0.0
+    settle_s: float | None = None
+
+    def settle_for(self, duration_s: float) -> float:
+        return self.settle_s if self.settle_s is not None else min(10.0, duration_s / 2)
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     file: str
@@ -91,6 +110,9 @@ class Scenario:
     formation: Any = None  # mapping or file name, validated by the ground station
     ground_down_m: float = 0.0
     fleet: FleetSpec = IDEAL  # clocks, origins, sensors, faults (companion/config/fleet.py)
+    autopilot: str = "px4"  # the SITL's autopilot profile (docs/autopilots.md)
+    output: str = "actuators"  # what the companions send: rotor commands or attitude targets
+    campaign: CampaignSpec = field(default_factory=CampaignSpec)
 
     @property
     def sysids(self) -> tuple[int, ...]:
@@ -269,6 +291,10 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         tb.done()
     wind.done()
 
+    autopilot = top.string("autopilot", "px4", choices=AUTOPILOTS)
+    output = top.string("output", "actuators", choices=OUTPUTS)
+    if autopilot == "ardupilot" and output == "actuators":
+        raise top.error("autopilot ardupilot takes no actuator controls (GUIDED flies attitude targets)", "output")
     controller = _controller(top.section("controller", {}))
     formation = top.raw("formation", None)
     if formation is not None and not isinstance(formation, str | dict):
@@ -279,6 +305,7 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         fp = Path(formation)
         _referenced_file(top, "formation", fp if fp.is_absolute() or fp.exists() else file.parent / fp)
     fleet = parse_fleet(top.raw("fleet", None), str(file), seen)
+    campaign = _campaign(top.section("campaign", {}), vehicles, ground, duration)
     top.done()
     return Scenario(
         name=name,
@@ -300,7 +327,30 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         formation=formation,
         ground_down_m=ground,
         fleet=fleet,
+        autopilot=autopilot,
+        output=output,
+        campaign=campaign,
     )
+
+
+def _campaign(s: Section, vehicles: list[VehicleSpec], ground: float, duration: float) -> CampaignSpec:
+    spec = CampaignSpec(
+        s.number("start_offset_m", 0.0, minimum=0.0, maximum=10.0),
+        s.number("start_yaw_deg", 0.0, minimum=0.0, maximum=180.0),
+        s.number("settle_s", minimum=0.0) if s.has("settle_s") else None,
+    )
+    s.done()
+    if spec.settle_s is not None and spec.settle_s >= duration:
+        raise s.error(f"must be before the end of the flight (duration_s {duration:g})", "settle_s")
+    for v in vehicles:
+        # An offset must never start an air start in (or under) the ground.
+        if v.start == "air" and v.down_m + spec.start_offset_m >= ground:
+            raise s.error(
+                f"vehicle {v.sysid} at down_m {v.down_m:g} could start at or below the ground "
+                f"(ground_down_m {ground:g})",
+                "start_offset_m",
+            )
+    return spec
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:
