@@ -59,3 +59,9 @@ wind:
 # restores one clock, one origin and perfect sensors.
 fleet:
   nav: rtk
+# What `heliform-gcs campaign` varies beyond the seed (which draws the
+# uncertainty and the turbulence): each start moved by up to 0.3 m along
+# north, east and down and turned by up to 5 deg (chosen); errors count from
+# 10 s on, when the initial formation error has converged. A single flight
+# (`heliform-gcs fly`) starts where the vehicles above say.
+campaign: {start_offset_m: 0.3, start_yaw_deg: 5, settle_s: 10}

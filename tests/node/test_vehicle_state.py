@@ -39,7 +39,7 @@ class FakeLink:
 
 
 def _link(frame: CompanionFrame) -> tuple[VehicleLink, Codec]:
-    vl = VehicleLink(FakeLink(), 7, Codec(7, 191), frame, HOME, EPOCH_S, 0.01)
+    vl = VehicleLink(FakeLink(), 7, Codec(7, 191), frame=frame, home=HOME, epoch_unix_s=EPOCH_S, period_s=0.01)
     return vl, Codec(7, 1)
 
 
