@@ -19,7 +19,8 @@ Attitude and body rates pass through: their lag would be paid in the
 attitude loop's stability margin, and their noise is small against the
 position terms (docs/fleet.md measures both).
 
-A position that departs from the prediction by more than ``gate_m`` (a
+A position that departs from the prediction by more than the gate -- six
+times the recent RMS of the innovations, at least ``gate_m`` (a
 GPS glitch, which the autopilot's EKF fuses within its glitch radius while
 the velocity says nothing moved; a reboot's new origin not yet announced)
 is held off for up to ``gate_s``: the filter coasts on the measured
@@ -28,8 +29,10 @@ positions again as soon as they agree with it; a departure that persists
 is then accepted at once. Without this a follower flies its glitch's metres
 off its slot, and its followers, flying on its published position, do not
 (the paper's scenario: a 5 m glitch on helicopter 2 put it 2 cm from
-helicopter 4; docs/fleet.md). The gate, 0.5 m, is five standard deviations
-of the GNSS preset's white noise.
+helicopter 4; docs/fleet.md). A glitch fused over half a second moves the
+position ~0.1 m a step: with RTK (innovations of ~1 cm) that is far beyond
+the gate; with standalone GNSS (~0.15 m) a glitch of a few metres is inside
+its own noise and bias anyway.
 """
 
 from __future__ import annotations
@@ -42,7 +45,7 @@ import numpy as np
 class StateFilter:
     """Constant-gain filter of the 12-state's position and velocity (NED, group frame)."""
 
-    def __init__(self, position_gain: float, velocity_gain: float, gate_m: float = 0.5, gate_s: float = 10.0) -> None:
+    def __init__(self, position_gain: float, velocity_gain: float, gate_m: float = 0.05, gate_s: float = 10.0) -> None:
         if not (0 < position_gain <= 1 and 0 < velocity_gain <= 1):
             raise ValueError("filter gains must be in (0, 1]")
         self.kp = position_gain
@@ -53,10 +56,15 @@ class StateFilter:
         self.t = 0.0
         self.gated_since: float | None = None
         self.gated = 0  # samples held off
+        # Mean square of the accepted innovations [m^2]: starts wide (a 1 m
+        # gate) and learns the navigation's noise in seconds.
+        self.wide_ms = (max(1.0, gate_m) / 6.0) ** 2
+        self.innov_ms = self.wide_ms
 
     def reset(self) -> None:
         self.x = None
         self.gated_since = None
+        self.innov_ms = self.wide_ms
 
     def update(self, t: float, z: np.ndarray) -> np.ndarray:
         """The filtered state at time t [s] from measurement z (12,)."""
@@ -68,7 +76,8 @@ class StateFilter:
         x = self.x
         pred = x[0:3] + z[3:6] * dt
         innov = z[0:3] - pred
-        if float(np.linalg.norm(innov)) > self.gate_m:
+        size = float(np.linalg.norm(innov))
+        if size > max(self.gate_m, 6.0 * math.sqrt(self.innov_ms)):
             if self.gated_since is None:
                 self.gated_since = t
             if t - self.gated_since < self.gate_s:
@@ -81,6 +90,10 @@ class StateFilter:
             pred = z[0:3].copy()  # it persisted: the new position is the position
             innov = np.zeros(3)
             x[3:6] = z[3:6]
+            self.innov_ms = self.wide_ms
+        else:
+            # About two seconds of memory at 100 Hz.
+            self.innov_ms += 0.005 * (size * size - self.innov_ms)
         self.gated_since = None
         out = np.array(z, dtype=float)
         out[0:3] = pred + self.kp * innov
