@@ -140,10 +140,14 @@ def test_offboard_loss_ends_in_the_firmware_s_hold(name, params):
         # Silent from here.
         text = c.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "for" in m.text and " s" in m.text, 60)
         ap = sim.vehicles[0].autopilot
-        t_text = max(m.time_boot_ms for m in c.log if m.get_type() == "LOCAL_POSITION_NED")
-        # Not before the firmware's timeout (simulated), and within a step of telemetry after it.
+        # The step of the text: the vehicle sends a step's streams, then its texts.
+        at = next(i for i, m in enumerate(c.log) if m is text)
+        t_text = max(m.time_boot_ms for m in c.log[:at] if m.get_type() == "LOCAL_POSITION_NED")
+        # Not before the firmware's timeout after the last set-point sent, and
+        # within two steps of it after the last one the vehicle received
+        # (simulated times both: a loaded machine delays the client's answers).
         assert t_text - t_last >= timeout * 1000 - 10, text.text
-        assert t_text - t_last <= timeout * 1000 + 100, text.text
+        assert t_text <= (ap.command_t + timeout) * 1000 + 20, (text.text, t_text, ap.command_t)
         # Two more simulated seconds in what the firmware does then.
         _, rows = _answer(c, 2.0, lambda t: None)
         att = c.wait_for(lambda m: m.get_type() == "ATTITUDE")
