@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from companion.config.loader import CONFIG_DIR, ConfigError, Section, finite_float, load_heli_params, load_yaml
-from companion.core.design import ControllerConfig
+from companion.core.design import LEADER_FORECASTS, ControllerConfig
 from companion.core.dynamics import hover_trim
 from companion.core.params import HeliParams
 from companion.core.path import PathSpec
@@ -139,6 +139,8 @@ def _controller(s: Section) -> ControllerConfig:
         default = getattr(_CONTROLLER_DEFAULTS, f.name)
         if isinstance(default, bool):
             values[f.name] = s.boolean(f.name, default)
+        elif f.name == "leader_forecast":
+            values[f.name] = s.string(f.name, default, choices=LEADER_FORECASTS)
         elif isinstance(default, int):
             values[f.name] = s.integer(f.name, default, minimum=1)
         elif isinstance(default, tuple):

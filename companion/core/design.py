@@ -25,6 +25,8 @@ from companion.core.params import HeliParams
 from companion.core.state import I_PITCH, I_ROLL, NX, RATE, VEL
 from companion.core.target import FormationTarget
 
+LEADER_FORECASTS = ("horizon", "constant_velocity")
+
 
 @dataclass(frozen=True)
 class ControllerConfig:
@@ -57,9 +59,30 @@ class ControllerConfig:
     precondition: bool = True
     newton_tol: float = 1e-6
     newton_max_iter: int = 50
+    # How a follower forecasts its leaders over the horizon: "horizon", the
+    # plan each leader shares (constant velocity where none is fresh), or
+    # "constant_velocity" (and no plan is shared). docs/string_stability.md.
+    leader_forecast: str = "horizon"
+    horizon_share_every: int = 1  # a plan goes out with every k-th state (bandwidth: docs/protocol.md)
+    horizon_max_age_s: float = 0.1  # an older plan is stale: constant velocity instead
+    # With horizon forecasts: the velocity reference of the state regularization
+    # is the slot's (the leaders' frame turning at their planned yaw rate).
+    slot_velocity: bool = True
 
     def __post_init__(self) -> None:
-        positive = ("horizon_dt_s", "zeta", "q_position", "fd_step", "collision_radius_m", "observer_time_constant_s")
+        if self.leader_forecast not in LEADER_FORECASTS:
+            raise ValueError(
+                f"leader_forecast must be one of {', '.join(LEADER_FORECASTS)} (got {self.leader_forecast!r})"
+            )
+        positive = (
+            "horizon_max_age_s",
+            "horizon_dt_s",
+            "zeta",
+            "q_position",
+            "fd_step",
+            "collision_radius_m",
+            "observer_time_constant_s",
+        )
         if not self.observer_torque_time_constant_s >= 0.0:
             raise ValueError("observer_torque_time_constant_s must be >= 0 (0: off)")
         for name in positive:
@@ -153,6 +176,7 @@ def make_problem(
         state_weights=tuple(w),
         terminal_state_scale=config.terminal_state_scale,
         yaw_relative=config.yaw_relative,
+        slot_velocity=config.slot_velocity and config.leader_forecast == "horizon",
     )
 
 

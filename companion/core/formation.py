@@ -63,7 +63,7 @@ ANGLE_MASK = {  # wrapped into [-pi, pi) in the error
     L_ALPHA: (False, True, False, True),
     L_L: (False, False, True, True),
 }
-GEO = 9  # leader geometry per node: control point (3), cos(yaw), sin(yaw), velocity (3), yaw
+GEO = 10  # leader geometry per node: control point (3), cos(yaw), sin(yaw), velocity (3), yaw, yaw rate
 
 # Regularization of the angle gradients at degenerate geometry [m].
 _EPS = 1e-6
@@ -92,7 +92,8 @@ def control_point_into(x, hp, out):
 
 @njit
 def geometry_into(state, hp, out):
-    """out = (p_c (3), cos psi, sin psi, v (3)) of one leader state."""
+    """out = (p_c (3), cos psi, sin psi, v (3), psi, psi rate) of one leader
+    state; the yaw rate from its body rates (Eq. (3))."""
     control_point_into(state, hp, out)
     out[3] = fmath.cos(state[8])
     out[4] = fmath.sin(state[8])
@@ -100,6 +101,9 @@ def geometry_into(state, hp, out):
     out[6] = state[4]
     out[7] = state[5]
     out[8] = state[8]
+    ct = fmath.cos(state[7])
+    sf, cf = fmath.sin(state[6]), fmath.cos(state[6])
+    out[9] = (sf * state[10] + cf * state[11]) / ct if abs(ct) > 1e-6 else 0.0
 
 
 @njit_inline
@@ -122,6 +126,7 @@ def geometry_rate_into(state, rate, hp, fr, out, dout):
     out[6] = state[4]
     out[7] = state[5]
     out[8] = state[8]
+    out[9] = rate[8]  # the forecast's yaw rate, held between nodes
     # d(R d) = R (e_x x d) dphi + R (a x d) dtheta + e_z x (R d) dpsi (see output_frame).
     ax, ay, az = 0.0, -dz * rate[6], dy * rate[6]
     bx, by, bz = (cf * dz + sf * dy) * rate[7], -sf * dx * rate[7], -cf * dx * rate[7]
@@ -135,6 +140,7 @@ def geometry_rate_into(state, rate, hp, fr, out, dout):
     dout[6] = rate[4]
     dout[7] = rate[5]
     dout[8] = rate[8]
+    dout[9] = 0.0
 
 
 @njit

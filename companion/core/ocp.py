@@ -46,6 +46,7 @@ from companion.core.cgmres.residual import (
     C_SIZE,
     C_UMAX,
     C_UMIN,
+    C_VSLOT,
     C_W,
     C_WC,
     C_WN,
@@ -102,6 +103,7 @@ class OCP:
     state_weights: tuple[float, ...] = (0.0,) * NX
     terminal_state_scale: float = 1.0
     yaw_relative: bool = False  # yaw output relative to the leader's (Eq. 10: absolute)
+    slot_velocity: bool = False  # velocity reference: the slot's as the leaders' frame turns (else the leaders')
 
     def __post_init__(self) -> None:
         if self.scheme not in N_LEADERS:
@@ -156,6 +158,7 @@ class OCP:
         c[C_W : C_W + NX] = self.state_weights
         c[C_WN] = self.terminal_state_scale
         c[C_YAWREL] = 1.0 if self.yaw_relative else 0.0
+        c[C_VSLOT] = 1.0 if self.slot_velocity else 0.0
         c.flags.writeable = False
         return c
 

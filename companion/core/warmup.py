@@ -28,7 +28,7 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
     each scheme on a throwaway controller, and the kernels called directly
     around it (the formation outputs and errors, the leaders' forecast, the
     target's transition, the rotation the shared states use, the hover
-    trim). numba caches each kernel on its own, and a kernel compiled only
+    trim, the rollout a leader shares). numba caches each kernel on its own, and a kernel compiled only
     inlined into the update is still cold when called directly: left out, a
     companion compiled it at its first step, seconds in which it did not
     answer. Returns the seconds it took."""
@@ -47,6 +47,7 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
         leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
         nodes, rates = constant_velocity_forecast(leaders, ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(n_leaders))
         ctrl.update(0.0, x, nodes, period, leader_rates=rates)
+        ctrl.planned_states(x)
         target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
         if scheme != TRACK:
             y, _ = formation_output(scheme, x, nodes[:, 0], params, config.yaw_relative)

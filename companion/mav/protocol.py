@@ -26,6 +26,11 @@ user command ids a meaning and names its status values:
 * **State sharing** -- each companion publishes its helicopter's state as
   ``ODOMETRY`` (NED position, attitude quaternion, body-frame velocity and
   rates, ``time_usec`` = the vehicle's clock) at the control rate.
+* **Shared horizon** -- a companion whose controller plans also sends its
+  planned trajectory as ``TRAJECTORY_REPRESENTATION_BEZIER`` (five control
+  points of one Bézier curve over the horizon, ``delta`` = the time to reach
+  each point if it were the last, ``time_usec`` = the plan's start on the
+  vehicle's clock), in the same datagram as its ``ODOMETRY``.
 """
 
 from __future__ import annotations
@@ -37,6 +42,7 @@ import numpy as np
 
 from companion.core.dynamics import rotation
 from companion.core.formation import L_ALPHA, L_L, N_LEADERS, TRACK
+from companion.core.plan import DEGREE, N_POINTS, Plan
 from companion.core.state import NX
 from companion.mav.codec import mav
 
@@ -247,6 +253,40 @@ def state_to_odometry(x: np.ndarray, t_us: int):
         mav.MAV_ESTIMATOR_TYPE_NAIVE,
         100,
     )
+
+
+MAX_PLAN_S = 60.0  # a plan longer than this is no NMPC horizon: rejected
+
+
+def plan_to_bezier(plan: Plan, t_us: int):
+    """A ``Plan`` -> TRAJECTORY_REPRESENTATION_BEZIER (local NED, as ODOMETRY).
+
+    ``t_us`` is the plan's start on the vehicle's clock [µs]. ``delta[i]`` is
+    PX4's "time it should take to get to this waypoint, if this is the final
+    waypoint": i T / 4 for the control point i of a curve of duration T (the
+    receiver reads the duration from the last valid point). Yaw is continuous
+    (not wrapped), so that the curve between the points is the plan's."""
+    p = plan.points
+    delta = [plan.duration_s * i / DEGREE for i in range(N_POINTS)]
+    return mav.MAVLink_trajectory_representation_bezier_message(
+        t_us, N_POINTS, list(p[:, 0]), list(p[:, 1]), list(p[:, 2]), delta, list(p[:, 3])
+    )
+
+
+def bezier_to_plan(m) -> Plan | None:
+    """TRAJECTORY_REPRESENTATION_BEZIER -> a ``Plan``; None if it is not one
+    heliform can fly against (another number of points, non-finite or
+    absurd values: then the follower forecasts at constant velocity)."""
+    if m.valid_points != N_POINTS:
+        return None
+    duration = m.delta[N_POINTS - 1]
+    values = (*m.pos_x, *m.pos_y, *m.pos_z, *m.pos_yaw)
+    if not (all(math.isfinite(v) for v in values) and math.isfinite(duration) and 0.0 < duration <= MAX_PLAN_S):
+        return None
+    if max(abs(v) for v in values[: 3 * N_POINTS]) > MAX_POSITION_M or max(abs(v) for v in m.pos_yaw) > 1e3:
+        return None
+    points = np.column_stack([m.pos_x, m.pos_y, m.pos_z, m.pos_yaw]).astype(float)
+    return Plan(m.time_usec * 1e-6, float(duration), points)
 
 
 def role_to_command(role: Role, target_sysid: int) -> object:

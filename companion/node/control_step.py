@@ -2,9 +2,12 @@
 
 No sockets and no clock: the simulated time ``t`` (the vehicle's) comes in
 with the state, so a lockstep flight computes the same numbers whatever its
-wall-clock timing. The leaders are forecast over the horizon (constant
-velocity and yaw rate, shifted by the data's age) or, for the group leader,
-the path is sampled.
+wall-clock timing. The leaders are forecast over the horizon from the plans
+they share (``controller.leader_forecast: horizon``, anchored on their
+latest states), at constant velocity and yaw rate where a plan is missing
+or stale (or with ``constant_velocity``), shifted by the data's age; for the
+group leader the path is sampled. After a solve the step's own plan
+(``own_plan``) is what the companion shares with its followers.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
 from companion.core.path import VirtualLeader
+from companion.core.plan import Plan, fit_plan, plan_forecast
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -35,11 +39,13 @@ class LeaderData:
 
 @dataclass(frozen=True)
 class LeaderInputs:
-    """The leaders over the horizon: nodes and rates (n, N+1, 12), ages [s]."""
+    """The leaders over the horizon: nodes and rates (n, N+1, 12), ages [s];
+    ``planned``: per leader, whether its shared plan was used (else constant velocity)."""
 
     nodes: np.ndarray
     rates: np.ndarray
     ages: tuple[float, ...]
+    planned: tuple[bool, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -118,9 +124,13 @@ class ControlStep:
 
     # ------------------------------------------------------------ leaders
 
-    def leader_inputs(self, t: float, leaders: dict[int, LeaderData]) -> LeaderInputs | None:
+    def leader_inputs(
+        self, t: float, leaders: dict[int, LeaderData], plans: dict[int, Plan] | None = None
+    ) -> LeaderInputs | None:
         """The role's leaders over the horizon at time ``t``, or None if any
-        is missing or older than the leader timeout (simulated seconds)."""
+        is missing or older than the leader timeout (simulated seconds).
+        ``plans``: the leaders' shared plans (by system id), used when the
+        controller forecasts by horizon and the plan is fresh."""
         ocp = self.controller.ocp
         n_steps, dtau = ocp.n_steps, ocp.dtau
         if self.role.scheme == TRACK:
@@ -141,7 +151,27 @@ class ControlStep:
             states.append(d.x)
             ages.append(max(age, 0.0))
         nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
-        return LeaderInputs(nodes, rates, tuple(ages))
+        planned = [False] * len(states)
+        if plans and self.config.leader_forecast == "horizon":
+            for j, s in enumerate(self.role.leaders):
+                plan = plans.get(s)
+                t_state = leaders[s].t_us * 1e-6
+                # Stale: older than the limit now, or made after the state it
+                # would be anchored on (a state lost, the plan of a newer one).
+                if plan is None or t - plan.t_s > self.config.horizon_max_age_s or plan.t_s > t_state + 1e-9:
+                    continue
+                nodes[j], rates[j] = plan_forecast(plan, leaders[s].x, t_state, t_state + ages[j], n_steps, dtau)
+                planned[j] = True
+        return LeaderInputs(nodes, rates, tuple(ages), tuple(planned))
+
+    def own_plan(self, t: float, x: np.ndarray) -> Plan | None:
+        """The trajectory the last update planned from ``x`` at ``t``, as a
+        Bézier to share (None: nothing to share -- no controller, a plan
+        too short just after a start, or forecasts by constant velocity)."""
+        if self.controller is None or self.config.leader_forecast != "horizon":
+            return None
+        dtau, states = self.controller.planned_states(x)
+        return fit_plan(t, states, dtau)
 
     def obstacles(self, t: float, own_sysid: int, peers: dict[int, LeaderData]) -> np.ndarray | None:
         """Every peer heard in the last second, forecast (collision avoidance)."""
@@ -243,6 +273,9 @@ def exercise(params: HeliParams, config: ControllerConfig, period_s: float, path
         step.update(0.0, x, inputs, None)
         step.track_error(0.0, x, inputs)
         step.leader_inputs(period_s, {101: LeaderData(0, x), 102: LeaderData(0, x)})
+        plan = step.own_plan(0.0, x)
+        if plan is not None:
+            step.leader_inputs(period_s, {101: LeaderData(10000, x), 102: LeaderData(10000, x)}, {101: plan, 102: plan})
 
 
 def time_updates(step: ControlStep, x: np.ndarray, inputs: LeaderInputs, n: int) -> np.ndarray:

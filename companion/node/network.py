@@ -2,7 +2,8 @@
 
 One UDP socket carries it all: the peers' ODOMETRY (each companion publishes
 its state at the control rate to whoever subscribed with
-SET_MESSAGE_INTERVAL), heartbeats, the ground station's role commands, and
+SET_MESSAGE_INTERVAL) and, in the same datagram, the plan it shares
+(TRAJECTORY_REPRESENTATION_BEZIER, when it has one to share), heartbeats, the ground station's role commands, and
 our status to every ``--network`` entry and every ground station heard.
 
 Wall time (``now``) only keeps liveness here: when to renew a subscription,
@@ -19,9 +20,18 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from companion.core.plan import Plan
 from companion.mav.codec import Codec, mav
 from companion.mav.link import Address
-from companion.mav.protocol import COMPANION_COMPID, ROLE_COMMAND, ack, odometry_to_state, state_to_odometry
+from companion.mav.protocol import (
+    COMPANION_COMPID,
+    ROLE_COMMAND,
+    ack,
+    bezier_to_plan,
+    odometry_to_state,
+    plan_to_bezier,
+    state_to_odometry,
+)
 from companion.node.control_step import LeaderData
 
 GCS_TIMEOUT_S = 5.0  # MAVProxy and QGC send heartbeats at 1 Hz
@@ -52,6 +62,8 @@ class FormationNetwork:
         self.gcs_network: set[tuple[str, int]] = set()  # addresses that turned out to be ground stations
         self.subscribers: dict[tuple[str, int], float] = {}  # who asked for our state stream, until when
         self.own: tuple[np.ndarray, int] | None = None  # our last state and its time [µs]
+        self.plans: dict[int, Plan] = {}  # the newest plan every peer shared, by system id
+        self.plan: Plan | None = None  # ours, sent with each state while set (the caller sets it)
         self.next_subscribe = 0.0
 
     # ------------------------------------------------------------ sending
@@ -93,11 +105,20 @@ class FormationNetwork:
         station) with SET_MESSAGE_INTERVAL for ODOMETRY."""
         self.own = (x, t_us)
         data = self.codec.encode(state_to_odometry(x, t_us))
+        data += self._plan_frame()
         for addr, until in list(self.subscribers.items()):
             if now > until:
                 del self.subscribers[addr]
                 continue
             self.send_bytes(data, addr)
+
+    def _plan_frame(self) -> bytes:
+        """Our plan's frame to go in the state's datagram (b"" without one):
+        one datagram, so a follower that has a state has the plan sent with
+        it -- lockstep needs no second wait, and a lost datagram loses both."""
+        if self.plan is None:
+            return b""
+        return self.codec.encode(plan_to_bezier(self.plan, round(self.plan.t_s * 1e6)))
 
     def subscribe(self, wanted: set[int], now: float, force: bool = False) -> None:
         """Ask each peer in ``wanted`` for its state stream; renewed every
@@ -167,6 +188,14 @@ class FormationNetwork:
                 if prev is None or m.time_usec > prev.t_us:
                     self.peers[src] = LeaderData(int(m.time_usec), x)
                 self.known.add(src)
+            elif kind == "TRAJECTORY_REPRESENTATION_BEZIER" and src != self.sysid:
+                plan = bezier_to_plan(m)
+                if plan is None:
+                    self.counters["rejected_peer_plan"] += 1
+                    continue
+                prev_plan = self.plans.get(src)
+                if prev_plan is None or plan.t_s > prev_plan.t_s:
+                    self.plans[src] = plan
             # A peer's address is learnt from a frame that was used, not from any valid one.
             if m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
                 self.peer_heard[src] = now
@@ -211,7 +240,7 @@ class FormationNetwork:
                 # waiting for it), encoded anew: with signing, the same bytes again
                 # would be a replay to a follower that had them before its lapse.
                 x, t_us = self.own
-                self.send(state_to_odometry(x, t_us), addr)
+                self.send_bytes(self.codec.encode(state_to_odometry(x, t_us)) + self._plan_frame(), addr)
         self.send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, src, comp), addr)
 
     def alive(self, sysid: int, now: float, within_s: float) -> bool:

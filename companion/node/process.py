@@ -3,12 +3,13 @@
 One thread, one loop (``Companion.run``). Each time the vehicle's state of a
 new step arrives (ATTITUDE + LOCAL_POSITION_NED with the same time stamp):
 
-1. publish it to the formation network (ODOMETRY, the vehicle's time);
+1. publish it to the formation network (ODOMETRY, the vehicle's time, and
+   with it the plan of the last solve, ``controller.leader_forecast: horizon``);
 2. in lockstep, wait until every leader's state of the same step has
    arrived (for as long as that leader is alive), so a whole flight is
    deterministic;
 3. one control step (``control_step``): the leaders forecast over the
-   horizon, one controller update, and SET_ACTUATOR_CONTROL_TARGET stamped
+   horizon (from their plans, else at constant velocity), one controller update, and SET_ACTUATOR_CONTROL_TARGET stamped
    with the state's time -- never a command without a fresh state.
 
 Around it: roles, holds and faults (``supervisor``), status at 5 Hz of the
@@ -123,6 +124,7 @@ class Companion:
         self.step = ControlStep(sc.params, sc.controller, self.period, path, o.leader_timeout_s)
         self.loop = LoopStats([], [])
         self.solved_ms = -1  # the vehicle time [ms] of the last step the controller ran for
+        self.own_plan = None  # what the last solve planned (shared with the next state)
         self.warmup_s = math.nan  # set by the caller that loaded the kernels
         self._sel = selectors.DefaultSelector()
         self._vehicle_fd = vehicle_link.fileno()
@@ -147,6 +149,7 @@ class Companion:
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
                 break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
+                self.net.plan = self._plan_to_share()
                 self.net.publish(self.vehicle.x, round(self.vehicle.t * 1e6), time.monotonic())
                 self._control()
             elif self.vehicle.repeated and self.vehicle.repeat_command():
@@ -165,12 +168,13 @@ class Companion:
     def _control(self) -> None:
         """One step from a fresh state: wait (lockstep), solve, command."""
         sup, step, v = self.sup, self.step, self.vehicle
+        self.own_plan = None  # nothing to share unless this step solves
         if sup.role is None:
             return
         if self.o.lockstep:
             self._wait_for_leaders()
         stamp_ms = v.last_ms
-        inputs = step.leader_inputs(v.t, self.net.peers)
+        inputs = step.leader_inputs(v.t, self.net.peers, self.net.plans)
         if inputs is None:
             sup.leaders_missing(v.t, self.net.peers)
             v.command(step.u_trim, stamp_ms, self.params)
@@ -188,6 +192,7 @@ class Companion:
             sup.crashed(v.t, result.error)
         elif sup.solved(v.t, result.stats.ok, result.stats.f_norm):
             v.command(result.u, stamp_ms, self.params)
+            self.own_plan = step.own_plan(v.t, v.x)
             step.track_error(v.t, v.x, inputs)
             self._timing(result.stats.solve_time_s)
             return
@@ -201,12 +206,20 @@ class Companion:
         obstacles = self.step.obstacles(self.vehicle.t, self.o.sysid, self.net.peers)
         return self.step.update(self.vehicle.t, self.vehicle.x, inputs, obstacles)
 
+    def _plan_to_share(self):
+        """The last solve's plan, on every k-th step of the vehicle's clock
+        (``controller.horizon_share_every``; the others carry none)."""
+        every = self.step.config.horizon_share_every
+        if self.own_plan is None or (every > 1 and round(self.vehicle.t / self.period) % every != 0):
+            return None
+        return self.own_plan
+
     def _unsolved(self) -> bool:
         return self.sup.role is not None and self.vehicle.x is not None and self.solved_ms != self.vehicle.last_ms
 
     def _leaders_fresh(self) -> bool:
         """Every leader's data young enough for a solve (the lockstep wait then asks for this step's)."""
-        return self.step.leader_inputs(self.vehicle.t, self.net.peers) is not None
+        return self.step.leader_inputs(self.vehicle.t, self.net.peers, self.net.plans) is not None
 
     def _wait_for_leaders(self) -> None:
         """Lockstep: each leader's state of this step, for as long as that leader

@@ -49,6 +49,7 @@ from companion.core.cgmres.update import METHOD_CGMRES, METHOD_NEWTON, step_kern
 from companion.core.jit import HAVE_NUMBA
 from companion.core.observer import DisturbanceObserver
 from companion.core.params import HP_SIZE
+from companion.core.plan import rollout_into
 from companion.core.state import NX
 from companion.core.target import T_SIZE, FormationTarget
 
@@ -253,6 +254,20 @@ class Controller:
         """The (N+1, 12) state rollout of the last residual evaluation."""
         n1 = self._ocp.n_steps + 1
         return self._layout.view("ws")[: n1 * NX].reshape(n1, NX).copy()
+
+    def planned_states(self, x: np.ndarray) -> tuple[float, np.ndarray]:
+        """(dtau, states (N+1, 12)): the trajectory the current solution plans
+        from ``x`` (the state of the last update), the rollout of Eq. (18)
+        under U with the disturbance estimate, on the horizon step of the
+        last update. What a leader shares with its followers."""
+        ocp = self._ocp
+        X = np.empty((ocp.n_steps + 1, NX))
+        XD = np.empty_like(X)
+        dtau = self.horizon_dt
+        rollout_into(
+            np.asarray(x, dtype=float), self.U, ocp.block, dtau, ocp.model.packed, self.observer.disturbance, X, XD
+        )
+        return dtau, X
 
     def residual_norm(self, x: np.ndarray) -> float:
         """|F(t, x, U)| of the current solution with the horizon inputs of

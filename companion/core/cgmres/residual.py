@@ -54,6 +54,7 @@ CFG_FIELDS = (
     ("W", NX),  # state regularization weights, diagonal over x
     ("WN", 1),  # terminal multiple of the state regularization
     ("YAWREL", 1),  # 1: the yaw output is relative to the leader's
+    ("VSLOT", 1),  # 1: the velocity reference is the slot's (the leaders' frame turning), 0: the leaders'
 )
 CFG_OFFSETS: dict[str, int] = {}
 C_SIZE = 0
@@ -71,6 +72,7 @@ C_RS = CFG_OFFSETS["RS"]
 C_W = CFG_OFFSETS["W"]
 C_WN = CFG_OFFSETS["WN"]
 C_YAWREL = CFG_OFFSETS["YAWREL"]
+C_VSLOT = CFG_OFFSETS["VSLOT"]
 
 # Scratch needed by one residual evaluation beyond the (N+1) x 12 states.
 _SCRATCH = 12 + 12 + 4 + 4 + 4 + 4 + 24 + 12
@@ -88,15 +90,40 @@ def _regularization(xn, ref, geo1, geo2, two, cfg, scale, lam):
 
     r holds the leaders' mean velocity at the node, the trim roll and pitch,
     and zero body rates: damping of the internal dynamics that the four
-    formation outputs leave free (docs/tuning.md)."""
+    formation outputs leave free (docs/tuning.md). With VSLOT the velocity
+    reference is the velocity of the follower's point in the leaders' frame
+    as it turns, v_L + psi_dot e_z x (p - p_L): in a steady turn a slot off
+    the leader's track moves at another speed and direction than the leader,
+    and the leader's own velocity as the reference pulls the follower back
+    along its arc (0.13 m at 4 m in a 15 m turn at 1.5 m/s, measured)."""
     cost = 0.0
+    rot = cfg[C_VSLOT] != 0.0
+    om, rx, ry = 0.0, 0.0, 0.0
+    if rot:
+        if two:
+            om = 0.5 * (geo1[9] + geo2[9])
+            rx = xn[0] - 0.5 * (geo1[0] + geo2[0])
+            ry = xn[1] - 0.5 * (geo1[1] + geo2[1])
+        else:
+            om = geo1[9]
+            rx = xn[0] - geo1[0]
+            ry = xn[1] - geo1[1]
     for k in range(3):
         w = cfg[C_W + 3 + k]
         if w != 0.0:
             vref = 0.5 * (geo1[5 + k] + geo2[5 + k]) if two else geo1[5 + k]
+            if k == 0:
+                vref -= om * ry
+            elif k == 1:
+                vref += om * rx
             d = xn[3 + k] - vref
             lam[3 + k] += scale * w * d
             cost += 0.5 * scale * w * d * d
+            # The reference moves with the follower's position (VSLOT).
+            if k == 0:
+                lam[1] += scale * w * d * om
+            elif k == 1:
+                lam[0] -= scale * w * d * om
     for k in range(2):
         w = cfg[C_W + 6 + k]
         if w != 0.0:

@@ -1,0 +1,176 @@
+"""Shared horizons: a controller's planned trajectory, its Bézier form, and
+a follower's forecast of its leader from it.
+
+The NMPC already predicts its own trajectory over the horizon (the rollout
+of Eq. (18) under the inputs U it is about to apply). A leader that shares
+it lets its followers see a turn or a stop coming instead of guessing
+constant velocity over the whole horizon. On the wire the plan is one
+Bézier curve of degree ``DEGREE`` in position and (continuous) yaw over the
+horizon's length: five control points carry a 1 s horizon to millimetres
+(tests/core/test_plan.py), in 109 bytes of payload.
+
+The forecast from a plan is anchored on the leader's latest measured state:
+the plan's offset from that state (position, velocity, yaw) at the state's
+time is carried along the horizon, so a plan a few steps old, or a slight
+misfit, never jumps the leader away from where it is measured to be.
+Roll, pitch and the body rates are held at their measured values (they
+enter a follower's problem only through the control point's small offset
+from the centre of gravity).
+
+No I/O: the numbers in, the numbers out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.core.dynamics import fc_into
+from companion.core.jit import njit
+from companion.core.state import I_YAW, NX
+
+DEGREE = 4  # five control points: what TRAJECTORY_REPRESENTATION_BEZIER carries
+N_POINTS = DEGREE + 1
+MIN_DURATION_S = 0.05  # a horizon shorter than this (just after a start) is not shared
+
+
+@njit
+def rollout_into(x0, U, nb, dtau, hp, dist, X, XD):
+    """The explicit Euler rollout of Eq. (18) under U (``nb`` unknowns per
+    step, the first four the inputs) with the disturbance estimate ``dist``:
+    X[i] the states at t + i dtau, XD[i] = f(X[i], u_i) (XD[N] holds the
+    last step's input)."""
+    n_steps = X.shape[0] - 1
+    for k in range(NX):
+        X[0, k] = x0[k]
+    for i in range(n_steps + 1):
+        j = min(i, n_steps - 1)
+        fc_into(X[i], U[j * nb : j * nb + 4], hp, dist, XD[i])
+        if i < n_steps:
+            for k in range(NX):
+                X[i + 1, k] = X[i, k] + dtau * XD[i, k]
+
+
+def bernstein(s: np.ndarray, degree: int = DEGREE) -> np.ndarray:
+    """The Bernstein basis B[i, k] = C(n, k) s_i^k (1 - s_i)^(n - k), s in [0, 1]."""
+    s = np.asarray(s, dtype=float)[:, None]
+    k = np.arange(degree + 1)[None, :]
+    binom = np.array([math.comb(degree, j) for j in range(degree + 1)], dtype=float)[None, :]
+    return binom * s**k * (1.0 - s) ** (degree - k)
+
+
+def _power_from_bezier(points: np.ndarray) -> np.ndarray:
+    """Power-basis coefficients c[k] (of s^k) of the Bézier curve with control
+    points ``points`` (n+1, d): p(s) = sum_k c[k] s^k."""
+    n = points.shape[0] - 1
+    c = np.zeros_like(points, dtype=float)
+    for k in range(n + 1):
+        acc = np.zeros(points.shape[1])
+        for i in range(k + 1):
+            acc += (-1.0) ** (k - i) * math.comb(k, i) * points[i]
+        c[k] = math.comb(n, k) * acc
+    return c
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """A helicopter's own planned trajectory: a Bézier curve over
+    [t_s, t_s + duration_s] (its vehicle's clock, s) with control points
+    ``points`` (N_POINTS, 4) of [north, east, down (NED, m), yaw (rad,
+    continuous)]."""
+
+    t_s: float
+    duration_s: float
+    points: np.ndarray
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.points, dtype=float)
+        if p.shape != (N_POINTS, 4) or not np.all(np.isfinite(p)):
+            raise ValueError(f"a plan needs {N_POINTS} finite control points of 4 values")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0.0 and math.isfinite(self.t_s)):
+            raise ValueError("a plan needs a finite start and a duration > 0")
+        object.__setattr__(self, "points", p)
+        c = _power_from_bezier(p)
+        object.__setattr__(self, "_coeffs", c)
+
+    def sample(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(value, rate, second rate), each (len(tau), 4), of [p (3), yaw] at
+        ``tau`` seconds after the plan's start. Beyond its end the plan goes
+        on at its final velocity and yaw rate (before its start: at its
+        first), as the constant-velocity forecast would."""
+        T = self.duration_s
+        tau = np.asarray(tau, dtype=float)
+        s = np.clip(tau / T, 0.0, 1.0)
+        c = self._coeffs
+        n = c.shape[0] - 1
+        powers = s[:, None] ** np.arange(n + 1)[None, :]
+        val = powers @ c
+        d1 = np.zeros_like(val)
+        d2 = np.zeros_like(val)
+        for k in range(1, n + 1):
+            d1 += k * (s ** (k - 1))[:, None] * c[k]
+        for k in range(2, n + 1):
+            d2 += k * (k - 1) * (s ** (k - 2))[:, None] * c[k]
+        rate = d1 / T
+        acc = d2 / (T * T)
+        outside = (tau < 0.0) | (tau > T)
+        if np.any(outside):
+            dt = (tau - np.clip(tau, 0.0, T))[outside]
+            val[outside] += dt[:, None] * rate[outside]
+            acc[outside] = 0.0
+        return val, rate, acc
+
+
+def fit_plan(t_s: float, states: np.ndarray, dtau: float) -> Plan | None:
+    """The least-squares Bézier of a rollout ``states`` (N+1, 12) at
+    t_s + i dtau; None when the horizon is too short to be worth sharing."""
+    states = np.asarray(states, dtype=float)
+    n1 = states.shape[0]
+    duration = (n1 - 1) * dtau
+    if not (duration >= MIN_DURATION_S and np.all(np.isfinite(states))):
+        return None
+    s = np.arange(n1) / (n1 - 1)
+    yaw = np.unwrap(states[:, I_YAW])
+    data = np.column_stack([states[:, 0:3], yaw])
+    points, *_ = np.linalg.lstsq(bernstein(s), data, rcond=None)
+    return Plan(float(t_s), float(duration), points)
+
+
+def plan_forecast_into(
+    plan: Plan, state: np.ndarray, t_state_s: float, t_s: float, dtau: float, nodes: np.ndarray, rates: np.ndarray
+) -> None:
+    """A leader's states (``nodes``) and their rates (``rates``), each
+    (N+1, 12), at t_s + i dtau from its ``plan`` and its latest measured
+    ``state`` (of time ``t_state_s``): the plan, moved to pass through the
+    measured position, velocity and yaw at ``t_state_s``, the rest held."""
+    n1 = nodes.shape[0]
+    taus = np.concatenate([[t_state_s - plan.t_s], t_s - plan.t_s + dtau * np.arange(n1)])
+    val, rate, acc = plan.sample(taus)
+    d_pos = state[0:3] - val[0, 0:3]
+    d_vel = state[3:6] - rate[0, 0:3]
+    d_yaw = state[I_YAW] - val[0, 3]
+    d_yaw -= 2.0 * math.pi * math.floor((d_yaw + math.pi) / (2.0 * math.pi))
+    lead = (t_s - t_state_s) + dtau * np.arange(n1)  # time after the measured state
+    nodes[:] = state
+    rates[:] = 0.0
+    nodes[:, 0:3] = val[1:, 0:3] + d_pos + lead[:, None] * d_vel
+    nodes[:, 3:6] = rate[1:, 0:3] + d_vel
+    nodes[:, I_YAW] = val[1:, 3] + d_yaw
+    rates[:, 0:3] = nodes[:, 3:6]
+    rates[:, 3:6] = acc[1:, 0:3]
+    rates[:, I_YAW] = rate[1:, 3]
+
+
+def plan_forecast(
+    plan: Plan, state: np.ndarray, t_state_s: float, t_s: float, n_steps: int, dtau: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(nodes, rates), each (N+1, 12): ``plan_forecast_into`` into new arrays."""
+    nodes = np.empty((n_steps + 1, NX))
+    rates = np.empty_like(nodes)
+    plan_forecast_into(plan, np.asarray(state, dtype=float), t_state_s, t_s, dtau, nodes, rates)
+    return nodes, rates
+
+
+__all__ = ["DEGREE", "MIN_DURATION_S", "N_POINTS", "Plan", "bernstein", "fit_plan", "plan_forecast", "rollout_into"]
