@@ -103,6 +103,7 @@ def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, inte
             entry["reinits"] = c["counters"].get("reinits", 0)
         per[str(s)] = entry
     min_dist = None
+    rows: list = []
     states = out_dir / "states.bin"
     steps = 0
     if states.exists():
@@ -119,6 +120,7 @@ def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, inte
                     if d[k] < best[0]:
                         best = (float(d[k]), float(rec[k, 0]), ids[i], ids[j])
             min_dist = {"distance_m": best[0], "t_s": best[1], "pair": [best[2], best[3]]}
+            rows = _rows(header, rec, scenario, formation, g1)
     sitl = json.loads((out_dir / "sitl.json").read_text()) if (out_dir / "sitl.json").exists() else {}
     misses = sum(v.get("lockstep_misses", 0) for v in sitl.get("vehicles", {}).values())
     sim_t = sitl.get("sim_time_s", steps / scenario.control_rate_hz if steps else 0.0)
@@ -139,7 +141,18 @@ def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, inte
         "min_distance": min_dist,
         "gust_s": [g0, g1] if gust is not None else None,
         "helicopters": per,
+        "rows": rows,
     }
+
+
+def _rows(header: dict, rec: np.ndarray, scenario, formation, gust_end_s: float) -> list:
+    """Row-by-row errors (groundstation/rows.py) after convergence: after the
+    gust, or after the first third of a flight without one; at 50 Hz."""
+    from groundstation.rows import rows_of_flight
+
+    after = gust_end_s if math.isfinite(gust_end_s) else scenario.duration_s / 3.0
+    stride = max(1, round(scenario.control_rate_hz / 50.0))
+    return rows_of_flight(header, rec, formation.roles, scenario.params, after, stride)
 
 
 def _role_name(formation, s: int) -> str:
@@ -178,6 +191,14 @@ def print_table(summary: dict) -> str:
             f"{f('after_gust', 'rms_m'):>9} {f('after_gust', 'max_m'):>9} "
             f"{cu.get('median', math.nan):10.0f} {cu.get('p99', math.nan):7.0f} "
             f"{h.get('deadline_misses', 0):6d}"
+        )
+    for row in summary.get("rows", []):
+        amp = row["amplification"]
+        peak = "-" if row["peak_m"] is None else f"{row['peak_m']:.3f}"
+        rms = "-" if row["rms_m"] is None else f"{row['rms_m']:.3f}"
+        lines.append(
+            f"row {row['row']} ({len(row['helicopters'])} helicopters): peak {peak} m, RMS {rms} m after convergence"
+            + ("" if amp is None else f", {amp:.2f}x the row ahead")
         )
     md = summary.get("min_distance")
     if md:
