@@ -85,6 +85,40 @@ def workspace_size(n_steps: int) -> int:
 
 
 @njit_inline
+def _slot_velocity(xn, geo1, geo2, two, cfg, scale, lam):
+    """The velocity part of ``_regularization`` with VSLOT: the reference is
+    v_L + psi_dot e_z x (p - p_L) (the leaders' mean velocity, yaw rate and
+    control point), which moves with the follower's position p, so p gets
+    its share of the gradient too. Its own function, so that the plain
+    reference compiles to the same instructions as before it existed."""
+    if two:
+        om = 0.5 * (geo1[9] + geo2[9])
+        rx = xn[0] - 0.5 * (geo1[0] + geo2[0])
+        ry = xn[1] - 0.5 * (geo1[1] + geo2[1])
+    else:
+        om = geo1[9]
+        rx = xn[0] - geo1[0]
+        ry = xn[1] - geo1[1]
+    cost = 0.0
+    for k in range(3):
+        w = cfg[C_W + 3 + k]
+        if w != 0.0:
+            vref = 0.5 * (geo1[5 + k] + geo2[5 + k]) if two else geo1[5 + k]
+            if k == 0:
+                vref -= om * ry
+            elif k == 1:
+                vref += om * rx
+            d = xn[3 + k] - vref
+            lam[3 + k] += scale * w * d
+            cost += 0.5 * scale * w * d * d
+            if k == 0:
+                lam[1] += scale * w * d * om
+            elif k == 1:
+                lam[0] -= scale * w * d * om
+    return cost
+
+
+@njit_inline
 def _regularization(xn, ref, geo1, geo2, two, cfg, scale, lam):
     """Adds scale * W (x - r) to lam and returns scale * 1/2 |x - r|_W^2.
 
@@ -97,33 +131,16 @@ def _regularization(xn, ref, geo1, geo2, two, cfg, scale, lam):
     and the leader's own velocity as the reference pulls the follower back
     along its arc (0.13 m at 4 m in a 15 m turn at 1.5 m/s, measured)."""
     cost = 0.0
-    rot = cfg[C_VSLOT] != 0.0
-    om, rx, ry = 0.0, 0.0, 0.0
-    if rot:
-        if two:
-            om = 0.5 * (geo1[9] + geo2[9])
-            rx = xn[0] - 0.5 * (geo1[0] + geo2[0])
-            ry = xn[1] - 0.5 * (geo1[1] + geo2[1])
-        else:
-            om = geo1[9]
-            rx = xn[0] - geo1[0]
-            ry = xn[1] - geo1[1]
-    for k in range(3):
-        w = cfg[C_W + 3 + k]
-        if w != 0.0:
-            vref = 0.5 * (geo1[5 + k] + geo2[5 + k]) if two else geo1[5 + k]
-            if k == 0:
-                vref -= om * ry
-            elif k == 1:
-                vref += om * rx
-            d = xn[3 + k] - vref
-            lam[3 + k] += scale * w * d
-            cost += 0.5 * scale * w * d * d
-            # The reference moves with the follower's position (VSLOT).
-            if k == 0:
-                lam[1] += scale * w * d * om
-            elif k == 1:
-                lam[0] -= scale * w * d * om
+    if cfg[C_VSLOT] != 0.0:
+        cost += _slot_velocity(xn, geo1, geo2, two, cfg, scale, lam)
+    else:
+        for k in range(3):
+            w = cfg[C_W + 3 + k]
+            if w != 0.0:
+                vref = 0.5 * (geo1[5 + k] + geo2[5 + k]) if two else geo1[5 + k]
+                d = xn[3 + k] - vref
+                lam[3 + k] += scale * w * d
+                cost += 0.5 * scale * w * d * d
     for k in range(2):
         w = cfg[C_W + 6 + k]
         if w != 0.0:
