@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -74,6 +75,17 @@ def _power_from_bezier(points: np.ndarray) -> np.ndarray:
     return c
 
 
+# c = _TO_POWER @ points: the map is linear in the control points.
+_TO_POWER = _power_from_bezier(np.eye(N_POINTS))
+
+
+@lru_cache(maxsize=8)
+def _fit_matrix(n1: int) -> np.ndarray:
+    """(N_POINTS, n1): the least-squares control points of n1 samples
+    equally spaced over the curve (the Bernstein basis's pseudo-inverse)."""
+    return np.linalg.pinv(bernstein(np.arange(n1) / (n1 - 1)))
+
+
 @dataclass(frozen=True, eq=False)
 class Plan:
     """A helicopter's own planned trajectory: a Bézier curve over
@@ -92,8 +104,7 @@ class Plan:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0.0 and math.isfinite(self.t_s)):
             raise ValueError("a plan needs a finite start and a duration > 0")
         object.__setattr__(self, "points", p)
-        c = _power_from_bezier(p)
-        object.__setattr__(self, "_coeffs", c)
+        object.__setattr__(self, "coeffs", _TO_POWER @ p)
 
     def sample(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(value, rate, second rate), each (len(tau), 4), of [p (3), yaw] at
@@ -103,7 +114,7 @@ class Plan:
         T = self.duration_s
         tau = np.asarray(tau, dtype=float)
         s = np.clip(tau / T, 0.0, 1.0)
-        c = self._coeffs
+        c = self.coeffs
         n = c.shape[0] - 1
         powers = s[:, None] ** np.arange(n + 1)[None, :]
         val = powers @ c
@@ -131,11 +142,66 @@ def fit_plan(t_s: float, states: np.ndarray, dtau: float) -> Plan | None:
     duration = (n1 - 1) * dtau
     if not (duration >= MIN_DURATION_S and np.all(np.isfinite(states))):
         return None
-    s = np.arange(n1) / (n1 - 1)
-    yaw = np.unwrap(states[:, I_YAW])
-    data = np.column_stack([states[:, 0:3], yaw])
-    points, *_ = np.linalg.lstsq(bernstein(s), data, rcond=None)
-    return Plan(float(t_s), float(duration), points)
+    data = np.empty((n1, 4))
+    data[:, 0:3] = states[:, 0:3]
+    data[:, 3] = np.unwrap(states[:, I_YAW])
+    return Plan(float(t_s), float(duration), _fit_matrix(n1) @ data)
+
+
+@njit
+def _curve_at(c, T, tau, val, rate, acc):
+    """[p (3), yaw] of the power-basis curve ``c`` (n+1, 4) of duration T at
+    ``tau`` s, with its rate and second rate; outside [0, T] the curve goes
+    on at its end's rate (no acceleration)."""
+    s = min(max(tau / T, 0.0), 1.0)
+    n = c.shape[0] - 1
+    for j in range(4):
+        v, d1, d2, sp = 0.0, 0.0, 0.0, 1.0
+        for k in range(n + 1):  # sum c_k s^k and its two derivatives in s
+            v += c[k, j] * sp
+            if k + 1 <= n:
+                d1 += (k + 1) * c[k + 1, j] * sp
+            if k + 2 <= n:
+                d2 += (k + 2) * (k + 1) * c[k + 2, j] * sp
+            sp *= s
+        val[j] = v
+        rate[j] = d1 / T
+        acc[j] = d2 / (T * T)
+    if tau < 0.0 or tau > T:
+        dt = tau - min(max(tau, 0.0), T)
+        for j in range(4):
+            val[j] += dt * rate[j]
+            acc[j] = 0.0
+
+
+@njit
+def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates):
+    """The kernel of ``plan_forecast_into``: times relative to the plan's start."""
+    val = np.empty(4)
+    rate = np.empty(4)
+    acc = np.empty(4)
+    _curve_at(c, T, tau_state, val, rate, acc)
+    d_pos = np.empty(3)
+    d_vel = np.empty(3)
+    for k in range(3):
+        d_pos[k] = state[k] - val[k]
+        d_vel[k] = state[3 + k] - rate[k]
+    d_yaw = state[I_YAW] - val[3]
+    d_yaw -= 2.0 * math.pi * math.floor((d_yaw + math.pi) / (2.0 * math.pi))
+    for i in range(nodes.shape[0]):
+        tau = tau0 + i * dtau
+        lead = tau - tau_state  # time after the measured state
+        _curve_at(c, T, tau, val, rate, acc)
+        for k in range(NX):
+            nodes[i, k] = state[k]
+            rates[i, k] = 0.0
+        for k in range(3):
+            nodes[i, 3 + k] = rate[k] + d_vel[k]
+            nodes[i, k] = val[k] + d_pos[k] + lead * d_vel[k]
+            rates[i, k] = nodes[i, 3 + k]
+            rates[i, 3 + k] = acc[k]
+        nodes[i, I_YAW] = val[3] + d_yaw
+        rates[i, I_YAW] = rate[3]
 
 
 def plan_forecast_into(
@@ -145,22 +211,7 @@ def plan_forecast_into(
     (N+1, 12), at t_s + i dtau from its ``plan`` and its latest measured
     ``state`` (of time ``t_state_s``): the plan, moved to pass through the
     measured position, velocity and yaw at ``t_state_s``, the rest held."""
-    n1 = nodes.shape[0]
-    taus = np.concatenate([[t_state_s - plan.t_s], t_s - plan.t_s + dtau * np.arange(n1)])
-    val, rate, acc = plan.sample(taus)
-    d_pos = state[0:3] - val[0, 0:3]
-    d_vel = state[3:6] - rate[0, 0:3]
-    d_yaw = state[I_YAW] - val[0, 3]
-    d_yaw -= 2.0 * math.pi * math.floor((d_yaw + math.pi) / (2.0 * math.pi))
-    lead = (t_s - t_state_s) + dtau * np.arange(n1)  # time after the measured state
-    nodes[:] = state
-    rates[:] = 0.0
-    nodes[:, 0:3] = val[1:, 0:3] + d_pos + lead[:, None] * d_vel
-    nodes[:, 3:6] = rate[1:, 0:3] + d_vel
-    nodes[:, I_YAW] = val[1:, 3] + d_yaw
-    rates[:, 0:3] = nodes[:, 3:6]
-    rates[:, 3:6] = acc[1:, 0:3]
-    rates[:, I_YAW] = rate[1:, 3]
+    plan_nodes_into(plan.coeffs, plan.duration_s, t_state_s - plan.t_s, t_s - plan.t_s, dtau, state, nodes, rates)
 
 
 def plan_forecast(

@@ -18,6 +18,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.dynamics import hover_trim, rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
+from companion.core.plan import N_POINTS, Plan, plan_forecast
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -48,6 +49,7 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
         nodes, rates = constant_velocity_forecast(leaders, ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(n_leaders))
         ctrl.update(0.0, x, nodes, period, leader_rates=rates)
         ctrl.planned_states(x)
+        plan_forecast(Plan(0.0, 1.0, np.zeros((N_POINTS, 4))), x, 0.0, 0.0, ctrl.ocp.n_steps, ctrl.ocp.dtau)
         target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
         if scheme != TRACK:
             y, _ = formation_output(scheme, x, nodes[:, 0], params, config.yaw_relative)
