@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from companion.config.loader import ConfigError, Section, load_yaml
+from companion.config.scenario import DEFAULT_MIN_SEPARATION_M
 from companion.core.formation import L_ALPHA, L_L, TRACK
 from companion.mav.protocol import Role
 
@@ -111,7 +112,7 @@ def parse_formation(data: Any, file: str | Path, sysids: tuple[int, ...] | None 
     top = Section(data, file)
     top.string("schema", choices=(SCHEMA,))
     name = top.string("name", Path(str(file)).stem)
-    min_sep = top.number("min_separation_m", 1.5, above=0.0)
+    min_sep = top.number("min_separation_m", DEFAULT_MIN_SEPARATION_M, above=0.0)
     heli = top.section("helicopters")
     roles: dict[int, Role] = {}
     leader = None
@@ -288,3 +289,168 @@ def measure(role: Role, sysid: int, slots: dict[int, np.ndarray]) -> tuple[float
     n = np.cross([0.0, 0.0, 1.0], ch)
     m = np.cross(ch, n)
     return (float(np.linalg.norm(a)), float(np.linalg.norm(p - p2)), math.atan2(a @ n, a @ m), role.desired[3])
+
+
+def relabel(f: Formation, owner: dict[int, int], name: str | None = None) -> Formation:
+    """The same slots flown by other helicopters: ``owner`` maps each system
+    id of ``f`` to the helicopter that takes its slot (a permutation), and
+    every role's leaders are renamed alike."""
+    roles = {owner[s]: Role(r.scheme, tuple(owner[ld] for ld in r.leaders), r.desired) for s, r in f.roles.items()}
+    return Formation(name or f.name, f.file, f.min_separation_m, owner[f.leader], roles)
+
+
+# ---------------------------------------------------------------- generated formations
+
+SHAPES = ("triangle", "v", "line", "grid", "circle")
+
+
+def _generated_slots(shape: str, n: int, spacing: float) -> tuple[list[np.ndarray], list[tuple[int, ...]]]:
+    """Slot k's control point (leader frame: north ahead, east right) and the
+    indices of its leaders (one: l-alpha, two: l-l; slot 0 is the leader)."""
+    pts: list[np.ndarray] = [np.zeros(3)]
+    links: list[tuple[int, ...]] = [()]
+    if shape == "line":  # a column astern, each behind the one ahead
+        for k in range(1, n):
+            pts.append(np.array([-k * spacing, 0.0, 0.0]))
+            links.append((k - 1,))
+    elif shape == "v":  # two arms opening backwards at 45 deg, alternating left and right
+        c = spacing * math.sqrt(0.5)
+        last = {-1: 0, 1: 0}
+        for k in range(1, n):
+            side = -1 if k % 2 else 1
+            depth = (k + 1) // 2
+            pts.append(np.array([-depth * c, side * depth * c, 0.0]))
+            links.append((last[side],))
+            last[side] = k
+    elif shape == "triangle":  # rows of a triangular mesh, outer slots l-alpha, inner ones l-l
+        h = spacing * math.sqrt(3.0) / 2.0
+        index = {(0, 0): 0}
+        r = 1
+        while len(pts) < n:
+            for i in range(r + 1):
+                if len(pts) == n:
+                    break
+                index[(r, i)] = len(pts)
+                pts.append(np.array([-r * h, (i - r / 2.0) * spacing, 0.0]))
+                if i == 0:
+                    links.append((index[(r - 1, 0)],))
+                elif i == r:
+                    links.append((index[(r - 1, r - 1)],))
+                else:
+                    links.append((index[(r - 1, i - 1)], index[(r - 1, i)]))
+            r += 1
+    elif shape == "grid":  # rows abreast, the leader in the middle of the first; each behind the one ahead
+        width = max(1, math.ceil(math.sqrt(n)))
+        cols = [0, *[c for j in range(1, width) for c in (j, -j)][: width - 1]]
+        cols.sort(key=lambda c: (abs(c), c))
+        index: dict[tuple[int, int], int] = {}
+        row = 0
+        while len(pts) < n or row == 0:
+            for c in cols:
+                if (row, c) == (0, 0):
+                    index[(0, 0)] = 0
+                    continue
+                if len(pts) == n:
+                    break
+                index[(row, c)] = len(pts)
+                pts.append(np.array([-row * spacing, c * spacing, 0.0]))
+                if row == 0:
+                    links.append((index[(0, c - 1 if c > 0 else c + 1)],))
+                else:
+                    links.append((index[(row - 1, c)],))
+            row += 1
+    elif shape == "circle":  # on a circle behind the leader, neighbours spacing apart, chained down both sides
+        radius = spacing / (2.0 * math.sin(math.pi / n)) if n > 1 else 0.0
+        prev = {-1: 0, 1: 0}
+        for k in range(1, n):
+            side = -1 if k % 2 else 1
+            step = (k + 1) // 2
+            theta = 2.0 * math.pi * step / n
+            pts.append(np.array([-radius * (1 - math.cos(theta)), side * radius * math.sin(theta), 0.0]))
+            links.append((prev[side],))
+            prev[side] = k
+    else:
+        raise ConfigError(f"unknown shape {shape!r} (choose from {', '.join(SHAPES)})")
+    return pts, links
+
+
+def generate_formation(shape: str, n: int, spacing_m: float, min_separation_m: float | None = None) -> dict:
+    """A formation document of ``n`` helicopters (system ids 1..n, 1 the
+    group leader) in ``shape`` with neighbours ``spacing_m`` apart; every
+    desired value is measured from the slots, so the file places them
+    exactly. Validated by ``parse_formation`` before it is returned."""
+    if not 2 <= n <= 250:
+        raise ConfigError(f"--n {n}: a formation has 2..250 helicopters")
+    if not (math.isfinite(spacing_m) and spacing_m > 0):
+        raise ConfigError(f"--spacing {spacing_m:g}: must be a distance > 0 in m")
+    limit = spacing_m / 2.0 if min_separation_m is None else min_separation_m
+    pts, links = _generated_slots(shape, n, spacing_m)
+    ids = list(range(1, n + 1))
+    slots = {ids[k]: pts[k] for k in range(n)}
+    helis: dict[int, dict] = {1: {"role": "leader"}}
+    for k in range(1, n):
+        leaders = tuple(ids[j] for j in links[k])
+        if len(leaders) == 1:
+            l_m, alpha, z, _ = measure(Role(L_ALPHA, leaders, (0.0, 0.0, 0.0, 0.0)), ids[k], slots)
+            helis[ids[k]] = {
+                "scheme": "l-alpha",
+                "leader": leaders[0],
+                "l_m": round(l_m, 6),
+                "alpha_deg": round(math.degrees(alpha), 6),
+                "z_m": round(z, 6),
+                "yaw_deg": 0,
+            }
+        else:
+            l1, l2, beta, _ = measure(Role(L_L, leaders, (0.0, 0.0, 0.0, 0.0)), ids[k], slots)
+            helis[ids[k]] = {
+                "scheme": "l-l",
+                "leaders": list(leaders),
+                "l1_m": round(l1, 6),
+                "l2_m": round(l2, 6),
+                "beta_deg": round(math.degrees(beta), 6),
+                "yaw_deg": 0,
+            }
+    doc = {
+        "schema": SCHEMA,
+        "name": f"{shape} of {n}, {spacing_m:g} m spacing",
+        "min_separation_m": float(limit),
+        "helicopters": helis,
+    }
+    parse_formation(doc, f"generated {shape} of {n}", tuple(ids))
+    return doc
+
+
+def start_positions(
+    f: Formation, north_m: float = 0.0, east_m: float = 0.0, down_m: float = -10.0
+) -> list[dict[str, float]]:
+    """A scenario's ``vehicles:`` entries near the slots (the leader at the
+    given point heading north): each off its slot by a fixed pattern of up
+    to 0.6 m horizontally and 0.3 m in height (an initial formation error,
+    as in the paper's Section V), shrunk where it would bring two closer
+    than the formation's limit."""
+    slots = slot_positions(f)
+    ids = sorted(slots)
+    for scale in (1.0, 0.5, 0.25, 0.0):
+        out = {}
+        for k, s in enumerate(ids):
+            off = (
+                np.zeros(3)
+                if s == f.leader
+                else scale * np.array([0.6 * math.cos(2.4 * k), 0.6 * math.sin(2.4 * k), 0.3 * (-1) ** k])
+            )
+            out[s] = slots[s] + off + np.array([north_m, east_m, down_m])
+        closest = min(
+            (float(np.linalg.norm(out[a] - out[b])) for i, a in enumerate(ids) for b in ids[i + 1 :]), default=math.inf
+        )
+        if closest >= f.min_separation_m:
+            break
+    return [
+        {
+            "sysid": s,
+            "north_m": round(float(out[s][0]), 3),
+            "east_m": round(float(out[s][1]), 3),
+            "down_m": round(float(out[s][2]), 3),
+            "yaw_deg": 0,
+        }
+        for s in ids
+    ]

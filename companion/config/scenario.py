@@ -28,6 +28,9 @@ from companion.core.path import PathSpec
 
 SCHEMA = "heliform/scenario/1"
 DEFAULT_SCENARIO = CONFIG_DIR / "paper_triangle6.yaml"
+# A formation file without ``min_separation_m`` keeps its helicopters this far
+# apart (the ground station's formation loader uses the same default).
+DEFAULT_MIN_SEPARATION_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -70,6 +73,17 @@ class TurbulenceSpec:
 
 
 @dataclass(frozen=True)
+class ScheduleEntry:
+    """A formation change at simulated time ``at_s``: from then on the group
+    moves to ``formation`` (a file, found as the scenario's own formation is)
+    over ``transition_s``. The ground station plans it before the flight."""
+
+    at_s: float
+    formation: str
+    transition_s: float = 10.0
+
+
+@dataclass(frozen=True)
 class Scenario:
     name: str
     file: str
@@ -89,6 +103,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     formation: Any = None  # mapping or file name, validated by the ground station
     ground_down_m: float = 0.0
+    schedule: tuple[ScheduleEntry, ...] = ()
 
     @property
     def sysids(self) -> tuple[int, ...]:
@@ -276,6 +291,9 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         # contents are validated there, against the vehicles.
         fp = Path(formation)
         _referenced_file(top, "formation", fp if fp.is_absolute() or fp.exists() else file.parent / fp)
+    schedule = _schedule(top, file, duration)
+    if formation is not None:
+        _check_start_separation(vehicles, _formation_limit(top, formation, file), file)
     top.done()
     return Scenario(
         name=name,
@@ -296,7 +314,63 @@ def parse_scenario(data: Any, file: str | Path) -> Scenario:
         controller=controller,
         formation=formation,
         ground_down_m=ground,
+        schedule=schedule,
     )
+
+
+def _formation_file(file: Path, name: str) -> Path:
+    fp = Path(name)
+    return fp if fp.is_absolute() or fp.exists() else file.parent / fp
+
+
+def _schedule(top: Section, file: Path, duration: float) -> tuple[ScheduleEntry, ...]:
+    """``schedule:``: a list of {at_s, formation, transition_s}, in time order,
+    each change over before the next begins and begun before the flight ends."""
+    raw = top.raw("schedule", [])
+    if not isinstance(raw, list):
+        raise top.error("must be a list of {at_s, formation, transition_s} entries", "schedule")
+    out: list[ScheduleEntry] = []
+    for i, item in enumerate(raw):
+        e = Section(item, file, f"schedule[{i}]")
+        at_s = e.number("at_s", minimum=0.0)
+        if at_s >= duration:
+            raise e.error(f"{at_s:g} s is not before the flight's end (duration_s = {duration:g})", "at_s")
+        name = e.string("formation")
+        _referenced_file(e, "formation", _formation_file(file, name))
+        transition = e.number("transition_s", 10.0, minimum=0.0)
+        if out and at_s < out[-1].at_s + out[-1].transition_s:
+            prev = out[-1]
+            raise e.error(
+                f"{at_s:g} s is before the previous change ends ({prev.at_s:g} + {prev.transition_s:g} s)", "at_s"
+            )
+        e.done()
+        out.append(ScheduleEntry(at_s, name, transition))
+    return tuple(out)
+
+
+def _formation_limit(top: Section, formation: Any, file: Path) -> float:
+    """The formation's ``min_separation_m`` as written (its other keys are
+    the ground station's to validate)."""
+    data = formation if isinstance(formation, dict) else load_yaml(_formation_file(file, formation))
+    value = data.get("min_separation_m", DEFAULT_MIN_SEPARATION_M) if isinstance(data, dict) else None
+    if isinstance(value, bool) or not isinstance(value, int | float) or not finite_float(value) or value <= 0:
+        return DEFAULT_MIN_SEPARATION_M  # the formation's own loader names the bad value
+    return float(value)
+
+
+def _check_start_separation(vehicles: list[VehicleSpec], limit: float, file: Path) -> None:
+    """Two helicopters starting closer than the formation's limit would start
+    in a breach: refused here, with the pair and the distance."""
+    for j, b in enumerate(vehicles):
+        pb = np.array([b.north_m, b.east_m, b.down_m if b.start == "air" else 0.0])
+        for a in vehicles[:j]:
+            pa = np.array([a.north_m, a.east_m, a.down_m if a.start == "air" else 0.0])
+            d = float(np.linalg.norm(pa - pb))
+            if d < limit:
+                raise ConfigError(
+                    f"{file}: vehicles[{j}]: helicopter {b.sysid} starts {d:.2f} m from helicopter {a.sysid}, "
+                    f"closer than the formation's min_separation_m = {limit:g}"
+                )
 
 
 def load_scenario(path: str | Path | None = None) -> Scenario:

@@ -58,7 +58,7 @@ def _write(path: Path, doc: object) -> Path:
 
 TOP_KEYS = (
     "control_rate_hz, controller, duration_s, formation, ground_down_m, group_leader, helicopter, home, name, path, "
-    "schema, seed, uncertainty, vehicles, wind"
+    "schedule, schema, seed, uncertainty, vehicles, wind"
 )
 CONTROLLER_KEYS = ", ".join(sorted(f.name for f in dataclasses.fields(ControllerConfig)))
 
