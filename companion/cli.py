@@ -62,10 +62,37 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--duration", type=float, metavar="S", help="stop at this vehicle time")
     ap.add_argument("--summary", metavar="FILE", help="write the loop statistics and counters as JSON at exit")
+    ap.add_argument(
+        "--timed-roles",
+        metavar="FILE",
+        help="roles to take at given simulated times (JSON a ground station writes for a scheduled change)",
+    )
     from companion.mav.signing import add_signing_arguments
 
     add_signing_arguments(ap)
     return ap
+
+
+def _timed_roles(path: str, sysid: int, known: set[int]) -> tuple:
+    """This helicopter's entries of a timed-roles file: {"SYSID": [{"t_s",
+    "scheme", "leaders", "desired", "transition_s"}, ...]}, in time order."""
+    import json
+    from pathlib import Path
+
+    from companion.mav.protocol import Role, RoleError, validate_role
+
+    try:
+        doc = json.loads(Path(path).read_text(encoding="utf-8"))
+        out = []
+        for e in doc.get(str(sysid), []):
+            role = Role(int(e["scheme"]), tuple(int(v) for v in e["leaders"]), tuple(float(v) for v in e["desired"]))
+            role = Role(role.scheme, role.leaders, role.desired, float(e["transition_s"]))
+            out.append((float(e["t_s"]), validate_role(role, sysid, known)))
+    except OSError as exc:
+        raise ValueError(f"--timed-roles {path}: {exc.strerror or exc}") from None
+    except (ValueError, KeyError, TypeError, AttributeError, RoleError) as exc:
+        raise ValueError(f"--timed-roles {path}: not a timed-roles file for helicopter {sysid}: {exc}") from None
+    return tuple(sorted(out, key=lambda tr: tr[0]))
 
 
 def _initial_role(args, parser):
@@ -151,6 +178,7 @@ def _main(argv: list[str] | None = None) -> int:
             leader_timeout_s=args.leader_timeout,
             initial_role=role,
             known_sysids=tuple(sorted(known)),
+            timed_roles=_timed_roles(args.timed_roles, args.sysid, known) if args.timed_roles else (),
             signing=signing_from_args(args),
         )
         # The sockets first: a busy port ends here, before a minute of loading.

@@ -74,15 +74,70 @@ def _stats(values: np.ndarray) -> dict:
     return {"rms_m": float(np.sqrt(np.mean(v * v))), "max_m": float(np.max(np.abs(v))), "samples": int(v.size)}
 
 
-def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, interrupted: bool = False) -> dict:
+def closest_pairs(positions: np.ndarray, chunk: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """Per time step of ``positions`` (T, n, 3): the smallest distance between
+    two helicopters [m] and the pair's indices (T, 2); in chunks of time so
+    48 helicopters need no gigabyte."""
+    steps, n = positions.shape[:2]
+    dist = np.full(steps, math.inf)
+    pair = np.zeros((steps, 2), dtype=int)
+    if n < 2:
+        return dist, pair
+    iu = np.triu_indices(n, 1)
+    for a in range(0, steps, chunk):
+        p = positions[a : a + chunk]
+        d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)[:, iu[0], iu[1]]
+        k = np.argmin(d, axis=1)
+        dist[a : a + chunk] = d[np.arange(len(k)), k]
+        pair[a : a + chunk] = np.stack([iu[0][k], iu[1][k]], axis=1)
+    return dist, pair
+
+
+def breaches(t: np.ndarray, dist: np.ndarray, pair: np.ndarray, limit: np.ndarray, ids: list[int]) -> list[dict]:
+    """Every stretch of time with two helicopters closer than the limit then
+    in force: its start and end [s], the closest distance in it, the pair."""
+    below = dist < limit
+    out = []
+    k = 0
+    while k < len(t):
+        if not below[k]:
+            k += 1
+            continue
+        j = k
+        while j + 1 < len(t) and below[j + 1]:
+            j += 1
+        w = k + int(np.argmin(dist[k : j + 1]))
+        out.append(
+            {
+                "from_s": float(t[k]),
+                "to_s": float(t[j]),
+                "distance_m": float(dist[w]),
+                "t_s": float(t[w]),
+                "pair": [ids[pair[w, 0]], ids[pair[w, 1]]],
+                "limit_m": float(limit[w]),
+            }
+        )
+        k = j + 1
+    return out
+
+
+def summarize(
+    out_dir: Path, scenario, formation, seed: int, wall_s: float, interrupted: bool = False, record=None
+) -> dict:
+    """The flight's summary. ``record`` (a ``flight.FlightRecord``) gives the
+    formations flown and the commands sent; without it, the scenario's
+    formation throughout."""
     out_dir = Path(out_dir)
     messages = read_tlog(out_dir / "flight.tlog") if (out_dir / "flight.tlog").exists() else []
     ferr = status_series(messages, "ferr_m")
     gust = scenario.gust
     g0, g1 = (gust.start_s, gust.end_s) if gust is not None else (math.inf, math.inf)
+    sitl = json.loads((out_dir / "sitl.json").read_text()) if (out_dir / "sitl.json").exists() else {}
+    flown = _formations(record, formation, sitl.get("sim_time_s"))
+    last = flown[-1]
     per: dict[str, dict] = {}
     for s in scenario.sysids:
-        entry: dict = {"role": _role_name(formation, s)}
+        entry: dict = {"role": last["role_names"].get(str(s), _role_name(formation, s))}
         series = ferr.get(s)
         if series is not None and series.size:
             t, v = series[:, 0], series[:, 1]
@@ -103,29 +158,47 @@ def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, inte
             entry["reinits"] = c["counters"].get("reinits", 0)
         per[str(s)] = entry
     min_dist = None
+    breach_list: list[dict] = []
     states = out_dir / "states.bin"
     steps = 0
     if states.exists():
         header, rec = read_state_log(states)
         steps = rec.shape[0]
         if steps:
-            ids = header["sysids"]
+            ids = list(header["sysids"])
             pos = np.stack([rec[:, 1 + 16 * k : 4 + 16 * k] for k in range(len(ids))], axis=1)
-            best = (math.inf, 0.0, 0, 0)
-            for i in range(len(ids)):
-                for j in range(i + 1, len(ids)):
-                    d = np.linalg.norm(pos[:, i] - pos[:, j], axis=1)
-                    k = int(np.argmin(d))
-                    if d[k] < best[0]:
-                        best = (float(d[k]), float(rec[k, 0]), ids[i], ids[j])
-            min_dist = {"distance_m": best[0], "t_s": best[1], "pair": [best[2], best[3]]}
-    sitl = json.loads((out_dir / "sitl.json").read_text()) if (out_dir / "sitl.json").exists() else {}
+            dist, pair = closest_pairs(pos)
+            t = rec[:, 0]
+            k = int(np.argmin(dist))
+            min_dist = {"distance_m": float(dist[k]), "t_s": float(t[k]), "pair": [ids[pair[k, 0]], ids[pair[k, 1]]]}
+            limit = np.full(steps, formation.min_separation_m)
+            for f in flown:
+                limit[t >= f["from_s"]] = f["min_separation_m"]
+            breach_list = breaches(t, dist, pair, limit, ids)
+    for f in flown:  # each formation's errors and closest pass over its own span
+        f["helicopters"] = {}
+        for s in scenario.sysids:
+            series = ferr.get(s)
+            if series is not None and series.size:
+                inside = (series[:, 0] >= f["from_s"]) & (series[:, 0] < f["to_s"])
+                f["helicopters"][str(s)] = {"role": f["role_names"].get(str(s)), **_stats(series[inside, 1])}
+        if steps:
+            inside = (t >= f["from_s"]) & (t < f["to_s"])
+            if inside.any():
+                k = int(np.flatnonzero(inside)[np.argmin(dist[inside])])
+                f["min_distance"] = {
+                    "distance_m": float(dist[k]),
+                    "t_s": float(t[k]),
+                    "pair": [ids[pair[k, 0]], ids[pair[k, 1]]],
+                }
     misses = sum(v.get("lockstep_misses", 0) for v in sitl.get("vehicles", {}).values())
     sim_t = sitl.get("sim_time_s", steps / scenario.control_rate_hz if steps else 0.0)
     return {
         "scenario": scenario.file,
         "scenario_name": scenario.name,
-        "formation": formation.file,
+        "formation": last["formation"],
+        "formations": flown,
+        "commands": record.commands if record is not None else [],
         "seed": seed,
         "duration_s": scenario.duration_s,
         "simulated_s": sim_t,
@@ -137,9 +210,35 @@ def summarize(out_dir: Path, scenario, formation, seed: int, wall_s: float, inte
         "lockstep_misses": misses,
         "min_separation_m": formation.min_separation_m,
         "min_distance": min_dist,
+        # Two helicopters closer than the formation's min_separation_m, at the
+        # start or at any moment: a breach (heliform-gcs fly exits with 3).
+        "breach": bool(breach_list),
+        "breaches": breach_list,
         "gust_s": [g0, g1] if gust is not None else None,
         "helicopters": per,
     }
+
+
+def _formations(record, formation, sim_time_s: float | None) -> list[dict]:
+    """The formations flown, each with its span [from_s, to_s)."""
+    if record is not None and record.formations:
+        flown = [dict(f) for f in record.formations]
+    else:
+        flown = [
+            {
+                "from_s": 0.0,
+                "formation": formation.file,
+                "name": formation.name,
+                "source": "scenario",
+                "min_separation_m": formation.min_separation_m,
+                "role_names": {str(s): _role_name(formation, s) for s in formation.roles},
+            }
+        ]
+    end = sim_time_s if sim_time_s is not None else math.inf
+    flown = [f for f in flown if f["from_s"] <= end] or flown[:1]
+    for a, b in zip(flown, [*flown[1:], None], strict=True):
+        a["to_s"] = b["from_s"] if b is not None else end
+    return flown
 
 
 def _role_name(formation, s: int) -> str:
@@ -185,5 +284,25 @@ def print_table(summary: dict) -> str:
             f"closest approach {md['distance_m']:.2f} m ({md['pair'][0]} and {md['pair'][1]} at "
             f"t = {md['t_s']:.1f} s); minimum separation {summary['min_separation_m']:g} m; "
             f"lockstep misses {summary['lockstep_misses']}"
+        )
+    flown = summary.get("formations", [])
+    if len(flown) > 1:
+        lines.append("formations flown:")
+        for f in flown:
+            errs = [h.get("max_m") for h in f.get("helicopters", {}).values() if h.get("max_m") is not None]
+            close = f.get("min_distance", {}).get("distance_m")
+            plan = f.get("plan", {}).get("kind")
+            lines.append(
+                f"  {f['from_s']:6.1f} - {f['to_s']:6.1f} s  {Path(str(f['formation'])).name:24} ({f['source']}"
+                + (f", plan {plan}" if plan else "")
+                + ")"
+                + (f"  max error {max(errs):.3f} m" if errs else "")
+                + (f", closest {close:.2f} m" if close is not None else "")
+            )
+    for b in summary.get("breaches", []):
+        lines.append(
+            f"BREACH: helicopters {b['pair'][0]} and {b['pair'][1]} {b['distance_m']:.2f} m apart at t = "
+            f"{b['t_s']:.2f} s, closer than min_separation_m = {b['limit_m']:g} (from {b['from_s']:.2f} to "
+            f"{b['to_s']:.2f} s)"
         )
     return "\n".join(lines)

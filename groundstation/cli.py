@@ -3,7 +3,8 @@
     heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N] [--base-port N]
     heliform-gcs status [--json] [--watch]
     heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
-    heliform-gcs reconfigure FORMATION.yaml [--transition S]
+    heliform-gcs reconfigure FORMATION.yaml [--transition S] [--keep-order] [--dry-run]
+    heliform-gcs formation new --shape triangle|v|line|grid|circle --n N --spacing S [--out FILE]
     heliform-gcs plot flight.tlog [--out DIR]
     heliform-gcs keygen KEYFILE [--passphrase TEXT]   # a MAVLink 2 signing key
 
@@ -86,6 +87,23 @@ def build_parser() -> argparse.ArgumentParser:
     flight_args(rc)
     rc.add_argument("formation", help="formation YAML")
     rc.add_argument("--transition", type=float, default=10.0, metavar="S", help="seconds for the change (default 10)")
+    rc.add_argument(
+        "--keep-order",
+        action="store_true",
+        help="every helicopter to the slot the file gives it (no reassignment; height layers where needed)",
+    )
+    rc.add_argument("--dry-run", action="store_true", help="show the plan, send nothing")
+
+    fm = sub.add_parser("formation", help="write formation files")
+    fsub = fm.add_subparsers(dest="formation_command", metavar="ACTION")
+    new = fsub.add_parser("new", help="a generated formation and the scenario's vehicles: block")
+    new.add_argument("--shape", required=True, choices=("triangle", "v", "line", "grid", "circle"))
+    new.add_argument("--n", type=int, required=True, metavar="N", help="helicopters (system ids 1..N, 1 leads)")
+    new.add_argument("--spacing", type=float, required=True, metavar="S", help="metres between neighbours")
+    new.add_argument(
+        "--min-separation", type=float, metavar="M", help="the formation's min_separation_m (default: half the spacing)"
+    )
+    new.add_argument("--out", metavar="FILE", help="write the formation here (default: standard output)")
 
     pl = sub.add_parser("plot", help="render trajectories.png and errors.png from a tlog")
     pl.add_argument("tlog")
@@ -155,6 +173,8 @@ def _main(argv: list[str] | None = None) -> int:
             return _plot(args.tlog, args.out)
         if args.command == "keygen":
             return _keygen(args)
+        if args.command == "formation":
+            return _formation(args, parser)
         from companion.mav.signing import signing_from_args
         from groundstation.live import find_flight
 
@@ -234,6 +254,15 @@ def _fly(args) -> int:
         return 130
     if any(e["what"].startswith("the simulator exited") for e in summary["events"]):
         return 1
+    if summary.get("breach"):
+        first = summary["breaches"][0]
+        print(
+            f"heliform-gcs: SEPARATION BREACH: {len(summary['breaches'])} time(s) two helicopters came closer than "
+            f"min_separation_m, first {first['pair'][0]} and {first['pair'][1]} at t = {first['t_s']:.2f} s "
+            f"({first['distance_m']:.2f} m); see {out / 'summary.json'}",
+            file=sys.stderr,
+        )
+        return 3
     return status
 
 
@@ -301,6 +330,19 @@ def _assign(ref, args, parser) -> int:
     known = set(ref.companions) if ref.path is not None else None
     role = validate_role(_role_from_args(args, parser), args.sysid, known)
     result = send_roles(ref, {args.sysid: role})[args.sysid]
+    from groundstation.flight import role_table
+    from groundstation.live import record_command
+
+    record_command(
+        ref,
+        {
+            "command": "assign",
+            "sysid": args.sysid,
+            **role_table({args.sysid: role})[str(args.sysid)],
+            "transition_s": role.transition_s,
+            "answers": {str(args.sysid): result},
+        },
+    )
     print(f"helicopter {args.sysid}: {result}")
     return 0 if result == "accepted" else 1
 
@@ -311,15 +353,53 @@ def _reconfigure(ref, args) -> int:
     if not (math.isfinite(args.transition) and args.transition >= 0):
         raise ValueError("--transition must be a number >= 0")
     sysids = tuple(sorted(ref.companions))
-    formation, results, closest = reconfigure(ref, args.formation, args.transition, sysids)
+
+    def say(text: str) -> None:
+        print(text, flush=True)
+
+    plan, results = reconfigure(
+        ref, args.formation, args.transition, sysids, keep_order=args.keep_order, dry_run=args.dry_run, say=say
+    )
+    print(plan.describe())
+    if len(plan.stages) > 1:
+        print(
+            f"{len(plan.stages)} stages over {plan.duration_s:g} s: "
+            + ", ".join(f"{st.duration_s:g} s from {st.start_s:g} s" for st in plan.stages)
+        )
     for s, r in sorted(results.items()):
         print(f"helicopter {s}: {r}")
-    if math.isfinite(closest):
-        print(
-            f"planned: closest pass {closest:.2f} m (minimum {formation.min_separation_m:g} m) over "
-            f"{args.transition:g} s"
-        )
+    if args.dry_run:
+        return 0
     return 0 if all(r == "accepted" for r in results.values()) else 1
+
+
+def _formation(args, parser) -> int:
+    import yaml
+
+    from groundstation.formation import generate_formation, parse_formation, start_positions
+
+    if args.formation_command != "new":
+        parser.parse_args(["formation", "--help"])
+        return 2
+    if args.min_separation is not None and not (math.isfinite(args.min_separation) and args.min_separation > 0):
+        raise ValueError(f"--min-separation {args.min_separation:g}: must be a distance > 0 in m")
+    doc = generate_formation(args.shape, args.n, args.spacing, args.min_separation)
+    f = parse_formation(doc, args.out or "generated", tuple(range(1, args.n + 1)))
+    text = (
+        f"# {doc['name']}: generated by heliform-gcs formation new --shape {args.shape} --n {args.n} "
+        f"--spacing {args.spacing:g}\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+    )
+    vehicles = yaml.safe_dump({"vehicles": start_positions(f)}, sort_keys=False, default_flow_style=None)
+    if args.out:
+        from pathlib import Path
+
+        Path(args.out).write_text(text)
+        print(f"heliform-gcs: wrote {args.out} ({args.n} helicopters, min_separation_m {f.min_separation_m:g})")
+        print("# the scenario's vehicles, each near its slot (the leader at 0, 0, -10 m heading north):")
+    else:
+        print(text + "---")
+    print(vehicles, end="")
+    return 0
 
 
 if __name__ == "__main__":

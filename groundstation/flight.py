@@ -416,6 +416,10 @@ def fly(
     standard 14560 when it is free. ``say`` gets the one-line notes (the
     compile line, companions still loading); default: standard output."""
     say = say or (lambda text: print(f"heliform-gcs: {text}", flush=True))
+    from groundstation.planning import plan_schedule
+
+    # Planned before anything starts: a schedule without a safe plan is refused here.
+    changes = plan_schedule(scenario, formation)
     duration = float(duration if duration is not None else scenario.duration_s)
     seed = scenario.seed if seed is None else seed
     if base_port is not None:
@@ -454,6 +458,7 @@ def fly(
             base_port if base_port is not None else free_base_port(scenario.sysids),
             say,
             lambda: interrupted,
+            changes,
         )
     finally:
         signal.signal(signal.SIGINT, old_int)
@@ -477,7 +482,11 @@ def _fly(
     base: int,
     say: Callable[[str], None],
     interrupted: Callable[[], bool],
+    changes: list | None = None,
 ) -> dict:
+    from groundstation.planning import timed_roles_document
+
+    changes = changes or []
     tlog = TlogWriter(out_dir / "flight.tlog")
     signing = None
     child_signing: list[str] = []
@@ -520,6 +529,18 @@ def _fly(
         return procs[f"companion{s}"]
 
     events: list[dict] = []
+    record = FlightRecord(out_dir, events)
+    record.formation_flown(0.0, formation, "scenario")
+    timed_args: list[str] = []
+    if changes:
+        # Every role of the schedule goes to the companions before the flight,
+        # each taken at its simulated time: a rerun flies the same steps.
+        timed = out_dir / "timed_roles.json"
+        timed.write_text(strict_json(timed_roles_document(changes)))
+        timed_args = ["--timed-roles", str(timed)]
+        for ch in changes:
+            say(f"scheduled at {ch.at_s:g} s: {Path(ch.file).name}: {ch.plan.describe()}")
+    pending_changes = list(changes)
     try:
         sitl = [
             py,
@@ -563,6 +584,7 @@ def _fly(
                 "--summary",
                 str(out_dir / f"companion{s}.json"),
                 *child_signing,
+                *timed_args,
             ]
             for o in scenario.sysids:
                 if o != s:
@@ -598,6 +620,7 @@ def _fly(
             raise FlightError(
                 f"the simulator exited (code {code}) before the flight started{_last_line(out_dir, 'sitl')}"
             )
+        record.command(0.0, {"command": "assign", "by": "fly", "roles": role_table(formation.roles)}, _answers(results))
         refused = {s: r for s, r in results.items() if r[0] != mav.MAV_RESULT_ACCEPTED}
         if refused and not interrupted():
             raise FlightError(
@@ -608,7 +631,17 @@ def _fly(
         t_sim, errs = 0.0, {}
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
         watch.tty = bar is not None and bar.tty
+        next_look = 0.0
         while procs["sitl"].poll() is None and not interrupted():
+            while pending_changes and t_sim >= pending_changes[0].at_s:
+                ch = pending_changes.pop(0)
+                record.scheduled(ch)
+                watch.roles = dict(ch.plan.target.roles)
+            if time.monotonic() >= next_look:  # live commands of other terminals, as they come
+                next_look = time.monotonic() + 0.5
+                roles = record.read_commands(t_sim)
+                if roles is not None:
+                    watch.roles = roles
             for m in link.drain(0.2):
                 kind = m.get_type()
                 if kind == "LOCAL_POSITION_NED":
@@ -646,6 +679,7 @@ def _fly(
                     watch.text(m, t_sim)
             watch.check(procs, t_sim, over=True)
         link.drain(0.1)
+        record.read_commands(t_sim)
         if bar is not None:
             bar.show(t_sim, max([v for v in errs.values() if math.isfinite(v)], default=math.nan), final=True)
     finally:
@@ -658,11 +692,157 @@ def _fly(
     wall = time.monotonic() - started
     from groundstation.analysis import summarize
 
-    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted())
+    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted(), record=record)
     summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
+
+
+def _answers(results: dict[int, tuple[int, int]]) -> dict[str, str]:
+    from companion.mav.protocol import REASONS
+
+    out = {}
+    for s, (result, code) in sorted(results.items()):
+        if result == mav.MAV_RESULT_ACCEPTED:
+            out[str(s)] = "accepted"
+        elif result == NO_ANSWER:
+            out[str(s)] = "no answer"
+        else:
+            out[str(s)] = f"refused: {REASONS.get(code, f'reason {code}')}"
+    return out
+
+
+COMMANDS_FILE = "commands.jsonl"  # live commands append here (groundstation.live); the flight reads it
+
+
+class FlightRecord:
+    """Every formation a flight flew, from when, and every command sent to
+    its companions with their answers: the ground station's own (the roles
+    at the start, a schedule's changes) and those of ``heliform-gcs assign``
+    and ``reconfigure`` from other terminals, which append to the run
+    folder's ``commands.jsonl``. Commands and changes are events too."""
+
+    def __init__(self, out_dir: Path, events: list[dict]) -> None:
+        self.path = Path(out_dir) / COMMANDS_FILE
+        self.events = events
+        self.formations: list[dict] = []
+        self.commands: list[dict] = []
+        self._offset = 0
+
+    def formation_flown(self, t_s: float, f: Formation, source: str, plan=None) -> None:
+        entry = {
+            "from_s": round(t_s, 2),
+            "formation": f.file,
+            "name": f.name,
+            "source": source,
+            "min_separation_m": f.min_separation_m,
+            "roles": role_table(f.roles),
+            "role_names": {str(s): role_name(r) for s, r in sorted(f.roles.items())},
+        }
+        if plan is not None:
+            entry["plan"] = plan_record(plan)
+        self.formations.append(entry)
+
+    def command(self, t_s: float, what: dict, answers: dict[str, str]) -> None:
+        self.commands.append({"t_s": round(t_s, 2), **what, "answers": answers})
+
+    def event(self, t_s: float, text: str) -> None:
+        self.events.append({"t_s": round(t_s, 2), "wall": time.time(), "sysid": None, "what": text})
+        print(f"heliform-gcs: t = {t_s:.1f} s: {text}", file=sys.stderr, flush=True)
+
+    def scheduled(self, ch) -> None:
+        name = Path(ch.file).name
+        self.formation_flown(ch.at_s, ch.plan.target, "schedule", ch.plan)
+        roles = {str(s): "timed role" for s in sorted(ch.plan.target.roles)}
+        self.command(ch.at_s, {"command": "schedule", "formation": ch.file, "plan": plan_record(ch.plan)}, roles)
+        self.event(ch.at_s, f"scheduled change to {name}: {ch.plan.describe()}")
+
+    def read_commands(self, t_sim: float) -> dict[int, Role] | None:
+        """New lines of commands.jsonl, stamped with the simulated time now;
+        the roles of a reconfiguration every companion accepted (else None)."""
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except OSError:
+            return None
+        end = data.rfind(b"\n") + 1  # a line still being written waits for the next look
+        self._offset += end
+        roles = None
+        for line in data[:end].splitlines():
+            try:
+                entry = json.loads(line)
+            except ValueError:
+                continue
+            if not isinstance(entry, dict):
+                continue
+            answers = entry.pop("answers", {})
+            entry.pop("wall", None)
+            self.command(t_sim, entry, answers)
+            ok = bool(answers) and all(v == "accepted" for v in answers.values())
+            kind = entry.get("command")
+            verdict = "accepted by all" if ok else "; ".join(f"{s}: {v}" for s, v in answers.items() if v != "accepted")
+            if kind == "reconfigure":
+                plan = entry.get("plan", {})
+                stage = entry.get("stage", 1)
+                self.event(
+                    t_sim,
+                    f"reconfigure to {Path(str(entry.get('formation'))).name} (stage {stage} of "
+                    f"{plan.get('stages', 1)}, plan {plan.get('kind')}, closest pass "
+                    f"{plan.get('closest_m', math.nan):.2f} m): {verdict}",
+                )
+                if ok and stage == 1:
+                    f = _formation_from_table(entry, plan)
+                    if f is not None:
+                        self.formation_flown(t_sim, f, "reconfigure")
+                        self.formations[-1]["plan"] = plan
+                        roles = dict(f.roles)
+            elif kind == "assign":
+                self.event(t_sim, f"assign to helicopter {entry.get('sysid')}: {verdict}")
+        return roles
+
+
+def _formation_from_table(entry: dict, plan: dict) -> Formation | None:
+    table = plan.get("target_roles")
+    if not isinstance(table, dict):
+        return None
+    try:
+        roles = {
+            int(s): Role(int(r["scheme"]), tuple(int(v) for v in r["leaders"]), tuple(float(v) for v in r["desired"]))
+            for s, r in table.items()
+        }
+        leader = next(s for s, r in roles.items() if r.scheme == 0)
+    except (KeyError, TypeError, ValueError, StopIteration):
+        return None
+    return Formation(
+        str(entry.get("name", "")), str(entry.get("formation")), float(plan.get("min_separation_m", 0.0)), leader, roles
+    )
+
+
+def plan_record(p) -> dict:
+    """A plan as the flight record keeps it."""
+    return {
+        "kind": p.kind,
+        "closest_m": p.closest_m,
+        "closest_t_s": p.closest_t_s,
+        "closest_pair": list(p.closest_pair),
+        "stages": len(p.stages),
+        "duration_s": p.duration_s,
+        "owner": {str(k): h for k, h in sorted(p.owner.items())},
+        "layers_m": {str(k): z for k, z in sorted(p.layers_m.items()) if z != 0.0},
+        "tried": [{"kind": k, "closest_m": d} for k, d in p.tried],
+        "text": p.describe(),
+        "min_separation_m": p.target.min_separation_m,
+        "target_roles": role_table(p.target.roles),
+    }
+
+
+def role_name(r: Role) -> str:
+    if r.scheme == 0:
+        return "leader (path)"
+    name = "l-alpha" if r.scheme == 1 else "l-l"
+    return f"{name} of {', '.join(map(str, r.leaders))}"
 
 
 def _mark(path: Path, info: dict, state: str) -> None:
@@ -837,7 +1017,9 @@ def role_table(roles: dict[int, Role]) -> dict[str, dict]:
 
 
 __all__ = [
+    "COMMANDS_FILE",
     "FlightError",
+    "FlightRecord",
     "GroundLink",
     "TlogWriter",
     "assign_roles",

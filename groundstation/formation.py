@@ -395,9 +395,9 @@ def generate_formation(shape: str, n: int, spacing_m: float, min_separation_m: f
             helis[ids[k]] = {
                 "scheme": "l-alpha",
                 "leader": leaders[0],
-                "l_m": round(l_m, 6),
-                "alpha_deg": round(math.degrees(alpha), 6),
-                "z_m": round(z, 6),
+                "l_m": round(float(l_m), 6),
+                "alpha_deg": round(math.degrees(float(alpha)), 6),
+                "z_m": round(float(z), 6),
                 "yaw_deg": 0,
             }
         else:
@@ -405,9 +405,9 @@ def generate_formation(shape: str, n: int, spacing_m: float, min_separation_m: f
             helis[ids[k]] = {
                 "scheme": "l-l",
                 "leaders": list(leaders),
-                "l1_m": round(l1, 6),
-                "l2_m": round(l2, 6),
-                "beta_deg": round(math.degrees(beta), 6),
+                "l1_m": round(float(l1), 6),
+                "l2_m": round(float(l2), 6),
+                "beta_deg": round(math.degrees(float(beta)), 6),
                 "yaw_deg": 0,
             }
     doc = {

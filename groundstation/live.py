@@ -9,6 +9,7 @@ to go on: the companions fly without a ground station.
 
 from __future__ import annotations
 
+import contextlib
 import ipaddress
 import json
 import math
@@ -22,8 +23,9 @@ from companion.mav.codec import mav
 from companion.mav.link import AddressError, parse_address
 from companion.mav.protocol import REASONS, STATE_NAMES, Role
 from companion.mav.signing import Signing
-from groundstation.flight import GroundLink, assign_roles, strict_json
-from groundstation.formation import Formation, load_formation, plan_transition
+from groundstation.flight import COMMANDS_FILE, GroundLink, assign_roles, plan_record, role_table, strict_json
+from groundstation.formation import Formation, load_formation, relabel
+from groundstation.planning import Plan, plan
 
 MODES = {0: "STANDBY", 1: "HOVER_HOLD", 2: "OFFBOARD", 3: "LAND"}
 SCHEMES = {0: "track", 1: "l-alpha", 2: "l-l"}
@@ -209,26 +211,106 @@ def send_roles(ref: FlightRef, roles: dict[int, Role], silence_s: float = 5.0) -
     return out
 
 
+def record_command(ref: FlightRef, entry: dict) -> None:
+    """A command and its answers into the flight's record (``commands.jsonl``
+    in its run folder), where the running ``fly`` reads it for the summary.
+    Helicopters given by address only have no run folder: nothing is kept."""
+    if ref.path is None:
+        return
+    line = strict_json({"wall": time.time(), **entry}).replace("\n", "")
+    with contextlib.suppress(OSError), (ref.path.parent / COMMANDS_FILE).open("a") as f:
+        f.write(line + "\n")
+
+
+def flown_formation(ref: FlightRef, sysids: tuple[int, ...]) -> Formation | None:
+    """The formation the flight flies now: its file, taken by the helicopters
+    an earlier plan gave its slots to (``owner`` in the flight file)."""
+    path = ref.info.get("formation")
+    if not path:
+        return None
+    f = load_formation(path, sysids)
+    owner = ref.info.get("owner")
+    if isinstance(owner, dict) and owner:
+        try:
+            f = relabel(f, {int(k): int(v) for k, v in owner.items()})
+        except (KeyError, TypeError, ValueError):
+            raise ConfigError(f"{ref.path}: not a flight file: 'owner' is not a mapping of system ids") from None
+    return f
+
+
+def sim_time(ref: FlightRef) -> float | None:
+    """The flight's simulated time now (its vehicles' clock), None if no vehicle answers."""
+    if not ref.vehicles:
+        return None
+    times = [r["t_s"] for r in poll_status(ref, 0.3).values() if "t_s" in r]
+    return max(times) if times else None
+
+
 def reconfigure(
-    ref: FlightRef, formation_path: str, transition_s: float, sysids: tuple[int, ...]
-) -> tuple[Formation, dict[int, str], float]:
-    """Validate, plan and send a new formation; returns (formation, results, closest pass)."""
+    ref: FlightRef,
+    formation_path: str,
+    transition_s: float,
+    sysids: tuple[int, ...],
+    keep_order: bool = False,
+    dry_run: bool = False,
+    say=None,
+) -> tuple[Plan, dict[int, str]]:
+    """Validate, plan and send a new formation: every stage of the plan at its
+    time (the flight's simulated time; wall time for helicopters given by
+    address). Returns (plan, each helicopter's answer, the worst over the
+    stages). PlanError when no plan keeps the helicopters apart; ``dry_run``
+    plans without sending (results then empty)."""
     new = load_formation(formation_path, sysids)
-    old_path = ref.info.get("formation")
-    closest = math.nan
-    if old_path:
-        old = load_formation(old_path, sysids)
-        closest, (t, a, b) = plan_transition(old, new, transition_s)
-        if closest < new.min_separation_m:
-            raise ConfigError(
-                f"{formation_path}: going there from {Path(old_path).name} brings helicopters {a} and "
-                f"{b} to {closest:.2f} m ({t:.1f} s into the change), below min_separation_m = "
-                f"{new.min_separation_m:g}; choose another order of the helicopters"
-            )
-    roles = {s: Role(r.scheme, r.leaders, r.desired, transition_s) for s, r in new.roles.items()}
-    results = send_roles(ref, roles)
+    old = flown_formation(ref, sysids)
+    if old is None:
+        old = new  # nothing known of the flight: the file's roles as they are, at once
+    p = plan(old, new, transition_s, keep_order=keep_order)
+    if dry_run:
+        return p, {}
+    results: dict[int, str] = {}
+    t0 = sim_time(ref)
+    wall0 = time.monotonic()
+    for k, stage in enumerate(p.stages, start=1):
+        if k > 1:
+            _wait_until(ref, t0, wall0, stage.start_s)
+        got = send_roles(ref, stage.roles)
+        record_command(
+            ref,
+            {
+                "command": "reconfigure",
+                "formation": str(Path(formation_path).resolve()),
+                "name": new.name,
+                "transition_s": transition_s,
+                "stage": k,
+                "plan": plan_record(p) | {"stages": len(p.stages)},
+                "roles": role_table(stage.roles),
+                "answers": {str(s): v for s, v in sorted(got.items())},
+            },
+        )
+        if say is not None and len(p.stages) > 1:
+            say(f"stage {k} of {len(p.stages)} sent at {stage.start_s:g} s into the change")
+        for s, v in got.items():
+            if results.get(s, "accepted") == "accepted":
+                results[s] = v
+        if not all(v == "accepted" for v in got.values()):
+            break  # the rest of a staged plan would start from somewhere else
     if ref.path is not None and all(v == "accepted" for v in results.values()):
         info = dict(ref.info)
         info["formation"] = str(Path(formation_path).resolve())
+        info["owner"] = {str(k): h for k, h in sorted(p.owner.items())}
         ref.path.write_text(strict_json(info))
-    return new, results, closest
+    return p, results
+
+
+def _wait_until(ref: FlightRef, t0: float | None, wall0: float, offset_s: float) -> None:
+    """Until ``offset_s`` after the change began: on the flight's clock when
+    its vehicles answer (a lockstep flight runs faster than the wall), else
+    on the wall clock."""
+    while True:
+        now = sim_time(ref) if t0 is not None else None
+        if now is not None:
+            if now - t0 >= offset_s:
+                return
+        elif time.monotonic() - wall0 >= offset_s:
+            return
+        time.sleep(0.1)

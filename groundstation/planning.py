@@ -402,4 +402,72 @@ def switch_roles(old: Formation, p: Plan) -> dict[int, Role]:
     return out
 
 
-__all__ = ["Plan", "PlanError", "Stage", "assign", "plan", "reassignment", "sweep", "switch_roles"]
+@dataclass(frozen=True)
+class ScheduledChange:
+    """One entry of a scenario's schedule, planned: from ``before`` (as flown)
+    to ``plan.target`` at simulated time ``at_s``."""
+
+    at_s: float
+    file: str
+    before: Formation
+    plan: Plan
+
+    def timed_roles(self) -> list[tuple[float, int, Role]]:
+        """(simulated s, helicopter, role): the switch of scheme or leaders at
+        once, then each stage at its time."""
+        out = [(self.at_s, s, r) for s, r in sorted(switch_roles(self.before, self.plan).items())]
+        for st in self.plan.stages:
+            out += [(self.at_s + st.start_s, s, r) for s, r in sorted(st.roles.items())]
+        return out
+
+
+def plan_schedule(scenario, formation: Formation) -> list[ScheduledChange]:
+    """Every change of ``scenario.schedule`` planned in turn, each from the
+    formation the one before leaves (PlanError / ConfigError naming the entry)."""
+    from groundstation.formation import load_formation
+
+    out = []
+    current = formation
+    for i, entry in enumerate(scenario.schedule):
+        where = f"{scenario.file}: schedule[{i}]"
+        try:
+            new = load_formation(entry.formation, scenario.sysids, Path(scenario.file).parent)
+            p = plan(current, new, entry.transition_s, keep_order=entry.keep_order)
+        except ConfigError as exc:
+            raise ConfigError(f"{where}: {exc}") from None
+        out.append(ScheduledChange(entry.at_s, str(new.file), current, p))
+        current = p.target
+    return out
+
+
+def timed_roles_document(changes: list[ScheduledChange]) -> dict[str, list[dict]]:
+    """What ``heliform-companion --timed-roles`` reads: per helicopter, its
+    roles in time order."""
+    doc: dict[str, list[dict]] = {}
+    for ch in changes:
+        for t, s, r in ch.timed_roles():
+            doc.setdefault(str(s), []).append(
+                {
+                    "t_s": t,
+                    "scheme": r.scheme,
+                    "leaders": list(r.leaders),
+                    "desired": [float(v) for v in r.desired],
+                    "transition_s": r.transition_s,
+                }
+            )
+    return doc
+
+
+__all__ = [
+    "Plan",
+    "PlanError",
+    "ScheduledChange",
+    "Stage",
+    "assign",
+    "plan",
+    "plan_schedule",
+    "reassignment",
+    "sweep",
+    "switch_roles",
+    "timed_roles_document",
+]

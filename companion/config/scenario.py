@@ -81,6 +81,7 @@ class ScheduleEntry:
     at_s: float
     formation: str
     transition_s: float = 10.0
+    keep_order: bool = False  # the file's helicopters to the file's slots (no reassignment)
 
 
 @dataclass(frozen=True)
@@ -328,7 +329,7 @@ def _schedule(top: Section, file: Path, duration: float) -> tuple[ScheduleEntry,
     each change over before the next begins and begun before the flight ends."""
     raw = top.raw("schedule", [])
     if not isinstance(raw, list):
-        raise top.error("must be a list of {at_s, formation, transition_s} entries", "schedule")
+        raise top.error("must be a list of {at_s, formation, transition_s, keep_order} entries", "schedule")
     out: list[ScheduleEntry] = []
     for i, item in enumerate(raw):
         e = Section(item, file, f"schedule[{i}]")
@@ -343,8 +344,9 @@ def _schedule(top: Section, file: Path, duration: float) -> tuple[ScheduleEntry,
             raise e.error(
                 f"{at_s:g} s is before the previous change ends ({prev.at_s:g} + {prev.transition_s:g} s)", "at_s"
             )
+        keep = e.boolean("keep_order", False)
         e.done()
-        out.append(ScheduleEntry(at_s, name, transition))
+        out.append(ScheduleEntry(at_s, name, transition, keep))
     return tuple(out)
 
 

@@ -68,6 +68,7 @@ class CompanionOptions:
     initial_role: Role | None = None
     known_sysids: tuple[int, ...] = ()
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
+    timed_roles: tuple[tuple[float, Role], ...] = ()  # (simulated s, role) in time order: a planned schedule
 
 
 def open_sockets(options: CompanionOptions) -> tuple[Link, socket.socket]:
@@ -131,6 +132,7 @@ class Companion:
         self._stop = False
         self._next_heartbeat = 0.0
         self._reports = ReportClock(o.status_hz)
+        self._timed = list(o.timed_roles)
 
     # ------------------------------------------------------------ loop
 
@@ -165,6 +167,8 @@ class Companion:
     def _control(self) -> None:
         """One step from a fresh state: wait (lockstep), solve, command."""
         sup, step, v = self.sup, self.step, self.vehicle
+        if self._timed and sup.role is not None:
+            self._timed_role()
         if sup.role is None:
             return
         if self.o.lockstep:
@@ -208,11 +212,27 @@ class Companion:
         """Every leader's data young enough for a solve (the lockstep wait then asks for this step's)."""
         return self.step.leader_inputs(self.vehicle.t, self.net.peers) is not None
 
-    def _wait_for_leaders(self) -> None:
+    def _timed_role(self) -> None:
+        """The roles a planned schedule gives this helicopter from this step's
+        time on (``--timed-roles``), taken before the step is solved and, in
+        lockstep, once the new leaders' states of this step are in: the same
+        step and the same numbers on every run."""
+        v = self.vehicle
+        while self._timed and v.t >= self._timed[0][0] - 0.5e-3:
+            _, role = self._timed.pop(0)
+            if self.o.lockstep:
+                self._wait_for_leaders(role)
+            try:
+                self._take(self.sup.offer(self.sup.validate(role), self.net.peers))
+            except RoleError as exc:
+                self.sup.refuse(exc)
+
+    def _wait_for_leaders(self, role: Role | None = None) -> None:
         """Lockstep: each leader's state of this step, for as long as that leader
         is alive (heard within ``lockstep_wait_s``). A wall-clock bound on the
         wait would let a slow start change the numbers; liveness does not."""
-        role, t_us, net = self.sup.role, self.vehicle.last_ms * 1000, self.net
+        timed = role is not None
+        role, t_us, net = role or self.sup.role, self.vehicle.last_ms * 1000, self.net
         if role.scheme == TRACK:
             return
         while not self._stop:
@@ -223,7 +243,8 @@ class Companion:
             if not all(net.alive(s, now, self.o.lockstep_wait_s) for s in missing):
                 self.sup.counters["lockstep_leader_misses"] += 1
                 return
-            net.subscribe(self.sup.wanted_leaders(), now)  # the first step: the stream may not be asked for yet
+            # The stream may not be asked for yet (the first step; a timed role's new leaders: now).
+            net.subscribe(self.sup.wanted_leaders() | set(role.leaders), now, force=timed)
             self._heartbeat(now)  # alive to those who wait for us in turn
             self._pump(0.05, network_only=True)
 
