@@ -15,13 +15,13 @@ the new formation's ``min_separation_m``, tries in turn:
    distances is the one whose straight moves never cross in the plane, the
    usual reason to choose it; the sweep then checks the arcs actually flown;
 2. **height layers** (staging): the helicopters that would meet climb or
-   descend to layers ``min_separation_m`` + 0.5 m apart while holding their
+   descend to layers ``min_separation_m`` + 1 m apart while holding their
    slots (the first quarter of the time), make the change in their layers
    (the middle half) and come back to one height (the last quarter);
 3. both together.
 
-The first plan whose sweep keeps everyone at least ``min_separation_m``
-apart is chosen; ``keep_order`` leaves reassignment out (the file's
+The first plan whose sweep keeps everyone at least ``min_separation_m`` +
+``PLAN_MARGIN_M`` apart is chosen (else the first that keeps the limit); ``keep_order`` leaves reassignment out (the file's
 helicopters go to the file's slots). When none does, ``PlanError`` says how
 close the best one came.
 
@@ -47,7 +47,11 @@ from companion.mav.protocol import Role
 from groundstation.formation import Formation, measure, relabel, slot_positions
 
 SAMPLES = 60  # sweep points per stage: a follower moving 10 m in 10 s moves < 0.3 m between two
-LAYER_MARGIN_M = 0.5  # layers this much further apart than the limit
+LAYER_MARGIN_M = 1.0  # layers this much further apart than the limit
+# A plan's sweep is the ideal geometry; the helicopters lag it by tenths of a
+# metre in a change (measured: 0.6 m in a 6 s swap of a V's arms). A plan
+# that keeps this margin too is preferred to one that only keeps the limit.
+PLAN_MARGIN_M = 0.5
 
 
 class PlanError(ConfigError):
@@ -319,7 +323,7 @@ def _layer_heights(old: Formation, target: Formation, duration_s: float) -> dict
     layers = dict.fromkeys(target.roles, 0.0)
     for _ in range(len(target.roles)):
         _, (d, _, (a, b)) = _layered(old, target, layers, duration_s)
-        if d >= target.min_separation_m:
+        if d >= target.min_separation_m + PLAN_MARGIN_M:
             break
         # The follower of the pair with the fewest helicopters behind it moves:
         # its followers in l-alpha links inherit a height change.
@@ -360,14 +364,17 @@ def plan(old: Formation, new: Formation, duration_s: float, keep_order: bool = F
             best = p
         return p
 
-    for kind, target, owner in candidates:
-        p = consider(kind, target, owner, {})
-        if p.closest_m >= limit:
+    plans = [consider(kind, target, owner, {}) for kind, target, owner in candidates]
+    for p in plans:
+        if p.closest_m >= limit + PLAN_MARGIN_M:
             return _with_tried(p, tried)
     for kind, target, owner in candidates:
         layers = _layer_heights(old, target, duration_s)
         name = "height layers" if kind == "direct" else "reassigned, height layers"
-        p = consider(name, target, owner, layers)
+        plans.append(consider(name, target, owner, layers))
+        if plans[-1].closest_m >= limit + PLAN_MARGIN_M:
+            return _with_tried(plans[-1], tried)
+    for p in plans:  # none with the margin: the first that keeps the limit
         if p.closest_m >= limit:
             return _with_tried(p, tried)
     assert best is not None

@@ -9,6 +9,7 @@ the path is sampled.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -23,6 +24,14 @@ from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
 from companion.mav.protocol import Role
+
+# A transition takes the formation through geometry no formation file
+# checked: for its duration the OCP's collision potential (W_c of Eq. (19),
+# 1/2 w_c max(0, 1 - d^2/r_s^2)^2 per neighbour) is on against every peer,
+# when the scenario's controller leaves it off. Off again once the
+# transition ends, so a flight without changes flies the same numbers.
+TRANSITION_COLLISION_WEIGHT = 50.0
+TRANSITION_COLLISION_RADIUS_M = 3.0
 
 
 @dataclass
@@ -76,6 +85,8 @@ class ControlStep:
         self.last_error = np.full(4, math.nan)
         self.ages: tuple[float, ...] = ()
         self.u_trim = params.hover_input.copy()
+        self.avoid_until: float | None = None  # the collision potential is on until then (a transition)
+        self._sep: float | None = None
 
     # ------------------------------------------------------------ roles
 
@@ -90,12 +101,16 @@ class ControlStep:
             if a is not None and b is not None:
                 sep = float(np.linalg.norm(a.x[:3] - b.x[:3]))
         old = self.role
+        avoid = role.transition_s > 0 and self.config.collision_weight <= 0 and role.scheme != TRACK
+        self.avoid_until = t + role.transition_s if avoid else None
+        self._sep = sep
+        config = self._config()
         if self.controller is not None and old is not None and (role.scheme, role.leaders) == (old.scheme, old.leaders):
             target = self.controller.target.transition_to(desired, t, role.transition_s)
-            problem = make_controller(self.params, self.config, role.scheme, desired, sep).ocp
+            problem = make_controller(self.params, config, role.scheme, desired, sep).ocp
             self.controller.set_problem(problem, target)
         else:
-            self.controller = make_controller(self.params, self.config, role.scheme, desired, sep)
+            self.controller = make_controller(self.params, config, role.scheme, desired, sep)
             if role.scheme == TRACK:
                 self.role_t0 = t if x is not None else 0.0
             start = self.measure(role, x, leaders) if role.transition_s > 0 else None
@@ -143,9 +158,31 @@ class ControlStep:
         nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
         return LeaderInputs(nodes, rates, tuple(ages))
 
+    def _config(self) -> ControllerConfig:
+        if self.avoid_until is None:
+            return self.config
+        return dataclasses.replace(
+            self.config,
+            collision_weight=TRANSITION_COLLISION_WEIGHT,
+            collision_radius_m=max(self.config.collision_radius_m, TRANSITION_COLLISION_RADIUS_M),
+        )
+
+    def avoiding(self, t: float) -> bool:
+        """The collision potential is on now (the scenario's, or a transition's)."""
+        return self.config.collision_weight > 0 or (self.avoid_until is not None and t < self.avoid_until)
+
+    def end_transition(self, t: float) -> None:
+        """After a transition: the scenario's own problem again (potential off)."""
+        if self.avoid_until is not None and t >= self.avoid_until and self.controller is not None:
+            self.avoid_until = None
+            problem = make_controller(
+                self.params, self.config, self.role.scheme, self.controller.target.desired, self._sep
+            ).ocp
+            self.controller.set_problem(problem, self.controller.target)
+
     def obstacles(self, t: float, own_sysid: int, peers: dict[int, LeaderData]) -> np.ndarray | None:
         """Every peer heard in the last second, forecast (collision avoidance)."""
-        if self.config.collision_weight <= 0:
+        if not self.avoiding(t):
             return None
         others = [d for s, d in sorted(peers.items()) if s != own_sysid and t - d.t_us * 1e-6 <= 1.0]
         if not others:
@@ -176,6 +213,7 @@ class ControlStep:
         """One controller update at simulated time ``t``. Any exception of
         the controller (numba's or the plain-Python fallback's) comes back
         as ``error``, never raised: the companion holds and keeps running."""
+        self.end_transition(t)
         try:
             u, stats = self.controller.update(
                 t, x, inputs.nodes, self.dt_since_last(t), leader_rates=inputs.rates, obstacles=obstacles

@@ -173,6 +173,9 @@ class Companion:
             return
         if self.o.lockstep:
             self._wait_for_leaders()
+            if step.avoiding(v.t) and step.role.scheme != TRACK:
+                # The potential reads every peer's state: this step's, as for leaders.
+                self._wait_for_leaders(Role(step.role.scheme, tuple(sorted(self.net.peer_addr)), step.role.desired))
         stamp_ms = v.last_ms
         inputs = step.leader_inputs(v.t, self.net.peers)
         if inputs is None:
@@ -302,7 +305,7 @@ class Companion:
         if v.x is not None:
             sup.vehicle_link(v.alive(now, self.o.vehicle_timeout_s))
         if sup.role is not None or sup.pending_role is not None:
-            neighbours = set(net.peer_addr) if self.step.config.collision_weight > 0 else set()
+            neighbours = set(net.peer_addr) if self.step.avoiding(v.t) else set()
             net.subscribe(sup.wanted_leaders() | neighbours, now)
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
