@@ -93,6 +93,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="every helicopter to the slot the file gives it (no reassignment; height layers where needed)",
     )
     rc.add_argument("--dry-run", action="store_true", help="show the plan, send nothing")
+    rc.add_argument(
+        "--from",
+        dest="from_formation",
+        metavar="FORMATION.yaml",
+        help="plan from this formation instead of the flight's, without a flight (implies --dry-run)",
+    )
 
     fm = sub.add_parser("formation", help="write formation files")
     fsub = fm.add_subparsers(dest="formation_command", metavar="ACTION")
@@ -175,6 +181,8 @@ def _main(argv: list[str] | None = None) -> int:
             return _keygen(args)
         if args.command == "formation":
             return _formation(args, parser)
+        if args.command == "reconfigure" and args.from_formation:
+            return _plan_only(args)
         from companion.mav.signing import signing_from_args
         from groundstation.live import find_flight
 
@@ -371,6 +379,25 @@ def _reconfigure(ref, args) -> int:
     if args.dry_run:
         return 0
     return 0 if all(r == "accepted" for r in results.values()) else 1
+
+
+def _plan_only(args) -> int:
+    from groundstation.formation import load_formation
+    from groundstation.planning import plan
+
+    if not (math.isfinite(args.transition) and args.transition >= 0):
+        raise ValueError("--transition must be a number >= 0")
+    old = load_formation(args.from_formation)
+    new = load_formation(args.formation, tuple(sorted(old.roles)))
+    p = plan(old, new, args.transition, keep_order=args.keep_order)
+    print(p.describe())
+    print("swept: " + ", ".join(f"{k} {d:.2f} m" for k, d in p.tried))
+    if len(p.stages) > 1:
+        print(
+            f"{len(p.stages)} stages over {p.duration_s:g} s: "
+            + ", ".join(f"{st.duration_s:g} s from {st.start_s:g} s" for st in p.stages)
+        )
+    return 0
 
 
 def _formation(args, parser) -> int:

@@ -21,7 +21,8 @@ the new formation's ``min_separation_m``, tries in turn:
 3. both together.
 
 The first plan whose sweep keeps everyone at least ``min_separation_m`` +
-``PLAN_MARGIN_M`` apart is chosen (else the first that keeps the limit); ``keep_order`` leaves reassignment out (the file's
+``PLAN_MARGIN_M`` apart is chosen (else the first that keeps the limit);
+``keep_order`` leaves reassignment out (the file's
 helicopters go to the file's slots). When none does, ``PlanError`` says how
 close the best one came.
 
@@ -175,6 +176,10 @@ def _sweep_once(structure, ids, a0, delta, duration_s, t0, samples) -> tuple[flo
         try:
             slots = slot_positions(structure, roles)
         except ConfigError:
+            if k == 0:
+                # The start is the geometry flown (separated); an l-l slot measured
+                # on a straight line of its leaders is a flat triangle, placed or not.
+                continue
             return 0.0, t0 + tau * duration_s, (0, 0)
         p = np.array([slots[s] for s in ids])
         d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=-1)[iu]
@@ -323,8 +328,8 @@ def _layer_heights(old: Formation, target: Formation, duration_s: float) -> dict
     layers = dict.fromkeys(target.roles, 0.0)
     for _ in range(len(target.roles)):
         _, (d, _, (a, b)) = _layered(old, target, layers, duration_s)
-        if d >= target.min_separation_m + PLAN_MARGIN_M:
-            break
+        if d >= target.min_separation_m + PLAN_MARGIN_M or a not in layers:
+            break  # apart enough, or a geometry that no layer mends (no triangle for an l-l slot)
         # The follower of the pair with the fewest helicopters behind it moves:
         # its followers in l-alpha links inherit a height change.
         movable = [s for s in (b, a) if s != target.leader and layers[s] == 0.0]
@@ -379,9 +384,10 @@ def plan(old: Formation, new: Formation, duration_s: float, keep_order: bool = F
             return _with_tried(p, tried)
     assert best is not None
     a, b = best.closest_pair
+    what = f"brings helicopters {a} and {b} to {best.closest_m:.2f} m" if a else "passes a slot with no triangle"
     raise PlanError(
-        f"{new.file}: no safe plan from {Path(old.file).name}: the best ({best.kind}) brings helicopters {a} and {b} "
-        f"to {best.closest_m:.2f} m, below min_separation_m = {limit:g}; tried "
+        f"{new.file}: no safe plan from {Path(old.file).name}: the best ({best.kind}) {what} "
+        f"({best.closest_t_s:.1f} s into the change), below min_separation_m = {limit:g}; tried "
         + ", ".join(f"{k} ({d:.2f} m)" for k, d in tried)
         + "; a longer transition does not help (the paths are the same), a larger spacing does"
     )
