@@ -1,0 +1,174 @@
+"""Scheduled formation changes flown end to end: planned, recorded, reproducible."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+from support.flight import free_block, write_scenario
+
+ROOT = Path(__file__).resolve().parents[2]
+GCS = [sys.executable, "-m", "groundstation.cli"]
+FORMATIONS = ROOT / "configs" / "formations"
+
+
+def _fly(scenario: Path, out: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", "--base-port", str(free_block())],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+
+
+def _v3(tmp_path: Path, name: str, left: int, right: int) -> str:
+    a = {"scheme": "l-alpha", "leader": 1, "l_m": 4.0, "z_m": 0.0}
+    doc = {
+        "schema": "heliform/formation/1",
+        "name": name,
+        "min_separation_m": 2.0,
+        "helicopters": {1: {"role": "leader"}, left: {**a, "alpha_deg": -135}, right: {**a, "alpha_deg": 135}},
+    }
+    (tmp_path / f"{name}.yaml").write_text(yaml.safe_dump(doc))
+    return f"{name}.yaml"
+
+
+def test_v_arms_swapping_sides_fly_on_height_layers_the_same_twice(tmp_path):
+    """Three in a V swap arms, each helicopter to the file's slot: straight,
+    2 and 3 would meet behind the leader; planned, 3 climbs a layer. The
+    change is taken at its step from the timed roles: two flights of the
+    same scenario write the same state log, byte for byte."""
+    vehicles = [
+        {"sysid": 1, "north_m": 0.0, "east_m": 0.0, "down_m": -10.0},
+        {"sysid": 2, "north_m": -2.8, "east_m": -2.8, "down_m": -10.0},
+        {"sysid": 3, "north_m": -2.8, "east_m": 2.8, "down_m": -10.0},
+    ]
+    scenario = write_scenario(
+        tmp_path / "swap.yaml",
+        vehicles,
+        waypoints=((0, 0, -10), (100, 0, -10)),
+        duration=9.0,
+        formation=_v3(tmp_path, "v3", 2, 3),
+        schedule=[{"at_s": 1.5, "formation": _v3(tmp_path, "v3_swapped", 3, 2), "transition_s": 6, "keep_order": True}],
+    )
+    runs = []
+    for k in range(2):
+        out = tmp_path / f"run{k}"
+        rc = _fly(scenario, out)
+        assert rc.returncode == 0, rc.stdout[-2000:] + rc.stderr[-2000:]
+        runs.append(out)
+    assert (runs[0] / "states.bin").read_bytes() == (runs[1] / "states.bin").read_bytes()
+    summary = json.loads((runs[0] / "summary.json").read_text())
+    flown = summary["formations"]
+    assert [Path(f["formation"]).name for f in flown] == ["v3.yaml", "v3_swapped.yaml"]
+    assert flown[1]["from_s"] == 1.5 and flown[1]["plan"]["kind"] == "height layers"
+    assert flown[1]["plan"]["layers_m"] and flown[1]["plan"]["closest_m"] >= 2.0
+    assert not summary["breach"] and summary["min_distance"]["distance_m"] >= 2.0
+    # The record: the roles at the start and the scheduled change, as commands and as an event.
+    assert [c["command"] for c in summary["commands"]] == ["assign", "schedule"]
+    whats = [e["what"] for e in summary["events"]]
+    assert any(w.startswith("scheduled change to v3_swapped.yaml: plan: height layers") for w in whats), whats
+    assert summary["formation"].endswith("v3_swapped.yaml")
+    assert summary["helicopters"]["2"]["role"] == "l-alpha of 1"
+    # The arms did swap: 2 ends right of the leader, 3 left (east of the leader's > 0).
+    from companion.config.statelog import read_state_log
+
+    header, rec = read_state_log(runs[0] / "states.bin")
+    east = {s: rec[-1, 2 + 16 * k] - rec[-1, 2] for k, s in enumerate(header["sysids"])}
+    assert east[2] > 2.0 and east[3] < -2.0, east
+
+
+def test_triangle_into_a_line_in_another_order_then_reversed(tmp_path):
+    """The paper's six: the triangle into the line 1 2 4 5 6 3 (straight,
+    3 would fly through the second row: 0.19 m), then that line reversed
+    (half turns about new leaders). Both fly with a plan, nobody closer
+    than the limit."""
+    paper = yaml.safe_load((ROOT / "configs" / "paper_triangle6.yaml").read_text())
+    scenario = write_scenario(
+        tmp_path / "six.yaml",
+        paper["vehicles"],
+        waypoints=((0, 0, -10), (100, 0, -10)),
+        duration=18.0,
+        formation=str(FORMATIONS / "triangle6.yaml"),
+        schedule=[
+            {"at_s": 2, "formation": str(FORMATIONS / "line6_mixed.yaml"), "transition_s": 7},
+            {"at_s": 10, "formation": str(FORMATIONS / "line6_reversed.yaml"), "transition_s": 7},
+        ],
+    )
+    out = tmp_path / "run"
+    rc = _fly(scenario, out)
+    assert rc.returncode == 0, rc.stdout[-2000:] + rc.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    kinds = [f.get("plan", {}).get("kind") for f in summary["formations"]]
+    assert kinds[0] is None and all(k is not None and k != "direct" for k in kinds[1:]), kinds
+    assert not summary["breach"], summary["breaches"]
+    assert summary["min_distance"]["distance_m"] >= 2.0
+    assert "formations flown:" in rc.stdout and "line6_reversed.yaml" in rc.stdout
+
+
+def test_fly_exits_3_on_a_breach(monkeypatch, tmp_path, capsys):
+    """The exit status and the loud line, from a summary with a breach (the
+    breach's detection is tested on a real state log in test_planning)."""
+    import groundstation.cli as cli
+    import groundstation.flight as flight
+
+    def fake_fly(scenario, formation, out, **kwargs):
+        return {
+            "scenario_name": "t",
+            "simulated_s": 1.0,
+            "wall_s": 1.0,
+            "sim_to_wall": 1.0,
+            "seed": 1,
+            "clock": "lockstep",
+            "helicopters": {},
+            "interrupted": False,
+            "events": [],
+            "breach": True,
+            "breaches": [{"from_s": 0.0, "to_s": 0.5, "distance_m": 0.0, "t_s": 0.0, "pair": [1, 2], "limit_m": 2.0}],
+        }
+
+    monkeypatch.setattr(flight, "fly", fake_fly)
+    monkeypatch.setattr(cli, "_plot", lambda *a, **k: 0)
+    assert cli.main(["fly", "--out", str(tmp_path / "run"), "--no-progress"]) == 3
+    captured = capsys.readouterr()
+    assert "BREACH: helicopters 1 and 2 0.00 m apart" in captured.out
+    assert "SEPARATION BREACH" in captured.err
+
+
+@pytest.mark.parametrize("n", [48])
+def test_plots_of_a_48_helicopter_formation_render(tmp_path, n):
+    """A synthetic tlog of a generated 48-helicopter triangle flying north
+    (positions at 10 Hz, the companions' leaders): the four figures render."""
+    import math
+
+    from companion.mav.codec import Codec, mav
+    from companion.mav.protocol import COMPANION_COMPID
+    from groundstation.flight import TlogWriter
+    from groundstation.formation import generate_formation, parse_formation, slot_positions
+    from groundstation.plots import render
+
+    f = parse_formation(generate_formation("triangle", n, 4.0), "tri48", tuple(range(1, n + 1)))
+    slots = slot_positions(f)
+    log = TlogWriter(tmp_path / "flight.tlog")
+    for k in range(100):  # 10 s
+        t_ms = 100 * k
+        for s, p in slots.items():
+            vehicle = Codec(s, 1)
+            companion = Codec(s, COMPANION_COMPID)
+            wobble = 0.2 * math.sin(0.5 * k + s)
+            msg = mav.MAVLink_local_position_ned_message(t_ms, p[0] + 0.15 * k, p[1] + wobble, -10.0, 1.5, 0, 0)
+            log.write(vehicle.encode(msg))
+            if k % 2 == 0:
+                role = f.roles[s]
+                for name, value in (("role", role.scheme), *zip(("lead1", "lead2"), role.leaders, strict=False)):
+                    log.write(companion.encode(mav.MAVLink_named_value_int_message(t_ms, name.encode(), int(value))))
+    log.close()
+    (tmp_path / "flight.json").write_text(json.dumps({"min_separation_m": f.min_separation_m}))
+    paths = render(tmp_path / "flight.tlog")
+    assert [p.name for p in paths] == ["trajectories.png", "errors.png", "plan.png", "separation.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)
