@@ -182,7 +182,19 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
             fly.wait(timeout=30)
     summary = strict_loads((out / "summary.json").read_text())
     assert summary["simulated_s"] == pytest.approx(45.0, abs=0.02)
-    assert summary["events"] == [], summary["events"]
+    # The record keeps the change: one event (nobody lost or silent), the
+    # formations flown with their spans, the command with every answer.
+    assert len(summary["events"]) == 1, summary["events"]
+    assert summary["events"][0]["what"].startswith("reconfigure to line6.yaml (stage 1 of 1, plan direct")
+    assert summary["events"][0]["what"].endswith("accepted by all")
+    flown = summary["formations"]
+    assert [Path(f["formation"]).name for f in flown] == ["triangle6.yaml", "line6.yaml"]
+    assert flown[0]["to_s"] == flown[1]["from_s"] > 6 and flown[1]["to_s"] == pytest.approx(45.0, abs=0.02)
+    assert summary["formation"].endswith("line6.yaml")
+    assert summary["helicopters"]["6"]["role"] == "l-alpha of 5"
+    assert set(flown[1]["helicopters"]) == {"1", "2", "3", "4", "5", "6"}
+    reconf = [c for c in summary["commands"] if c["command"] == "reconfigure"]
+    assert len(reconf) == 1 and set(reconf[0]["answers"].values()) == {"accepted"}
     # reconfigure rewrote the flight file with the new formation: still strict JSON.
     assert strict_loads((out / "flight.json").read_text())["formation"].endswith("line6.yaml")
     assert summary["min_distance"]["distance_m"] >= 2.0
@@ -208,9 +220,10 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
         assert np.sqrt(np.mean(tail**2)) < 0.35, s
 
 
-def test_reconfigure_refuses_a_crossing_plan(tmp_path):
-    """Without a running flight, the planner still judges a plan: the line
-    abreast 4 2 1 3 6 5 would fly 5 through 2 and 3."""
+def test_reconfigure_plans_a_crossing_change_instead_of_refusing(tmp_path):
+    """Without a running flight, the planner still judges a change: the
+    line abreast 4 2 1 3 6 5 would fly 5 through 2 and 3 straight; the plan
+    gives the slots to other helicopters (a dry run sends nothing)."""
     import yaml
 
     flight = tmp_path / "flight"
@@ -224,7 +237,7 @@ def test_reconfigure_refuses_a_crossing_plan(tmp_path):
         )
     )
     a = {"scheme": "l-alpha", "l_m": 4.0, "z_m": 0.0}
-    bad = {
+    crossing = {
         "schema": "heliform/formation/1",
         "name": "abreast",
         "min_separation_m": 2.0,
@@ -238,12 +251,17 @@ def test_reconfigure_refuses_a_crossing_plan(tmp_path):
         },
     }
     path = tmp_path / "abreast.yaml"
-    path.write_text(yaml.safe_dump(bad))
+    path.write_text(yaml.safe_dump(crossing))
     rc = subprocess.run(
-        [*GCS, "reconfigure", str(path), "--flight", str(flight)], cwd=ROOT, capture_output=True, text=True, timeout=60
+        [*GCS, "reconfigure", str(path), "--flight", str(flight), "--dry-run"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
-    assert rc.returncode == 2
-    assert "below min_separation_m = 2; choose another order of the helicopters" in rc.stderr
+    assert rc.returncode == 0, rc.stderr
+    assert rc.stdout.startswith("plan: reassigned; slots taken by other helicopters: ")
+    assert "helicopter" not in rc.stdout.split("\n", 1)[1]  # nothing sent, no answers
     assert "Traceback" not in rc.stderr
 
 
