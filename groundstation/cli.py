@@ -100,9 +100,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="plan from this formation instead of the flight's, without a flight (implies --dry-run)",
     )
 
-    fm = sub.add_parser("formation", help="write formation files")
-    fsub = fm.add_subparsers(dest="formation_command", metavar="ACTION")
-    new = fsub.add_parser("new", help="a generated formation and the scenario's vehicles: block")
+    fm = sub.add_parser("formation", help="write a generated formation file ('formation new')")
+    # One action for now; its flags belong to 'formation' so its --help shows them.
+    fm.add_argument("action", choices=("new",), help="new: a generated formation and the scenario's vehicles: block")
+    new = fm
     new.add_argument("--shape", required=True, choices=("triangle", "v", "line", "grid", "circle"))
     new.add_argument("--n", type=int, required=True, metavar="N", help="helicopters (system ids 1..N, 1 leads)")
     new.add_argument("--spacing", type=float, required=True, metavar="S", help="metres between neighbours")
@@ -405,9 +406,6 @@ def _formation(args, parser) -> int:
 
     from groundstation.formation import generate_formation, parse_formation, start_positions
 
-    if args.formation_command != "new":
-        parser.parse_args(["formation", "--help"])
-        return 2
     if args.min_separation is not None and not (math.isfinite(args.min_separation) and args.min_separation > 0):
         raise ValueError(f"--min-separation {args.min_separation:g}: must be a distance > 0 in m")
     doc = generate_formation(args.shape, args.n, args.spacing, args.min_separation)
