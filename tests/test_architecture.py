@@ -53,7 +53,7 @@ THIRD_PARTY = {
     "mav": {"numpy", "pymavlink", "fastcrc", "serial"},
     "node": {"numpy", "pymavlink"},
     "sim": {"numpy", "pymavlink"},
-    "gcs": {"numpy", "pymavlink", "matplotlib"},
+    "gcs": {"numpy", "pymavlink", "matplotlib", "scipy"},
 }
 # The numerics run the same in a test, a companion and the simulator.
 CORE_FORBIDDEN_STDLIB = {"socket", "selectors", "threading", "subprocess", "asyncio", "multiprocessing"}
