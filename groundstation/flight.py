@@ -679,6 +679,8 @@ def _fly(
                     watch.text(m, t_sim)
             watch.check(procs, t_sim, over=True)
         link.drain(0.1)
+        while pending_changes and t_sim >= pending_changes[0].at_s:  # one the loop's last look missed
+            record.scheduled(pending_changes.pop(0))
         record.read_commands(t_sim)
         if bar is not None:
             bar.show(t_sim, max([v for v in errs.values() if math.isfinite(v)], default=math.nan), final=True)
@@ -729,6 +731,8 @@ class FlightRecord:
         self.formations: list[dict] = []
         self.commands: list[dict] = []
         self._offset = 0
+        with contextlib.suppress(OSError):  # a run folder flown again (--out): its old commands are not this flight's
+            self.path.unlink()
 
     def formation_flown(self, t_s: float, f: Formation, source: str, plan=None) -> None:
         entry = {
