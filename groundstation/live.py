@@ -268,7 +268,7 @@ def reconfigure(
     if dry_run:
         return p, {}
     results: dict[int, str] = {}
-    t0 = sim_time(ref)
+    t0 = sim_time(ref) if len(p.stages) > 1 else None  # the clock only matters to stages after the first
     wall0 = time.monotonic()
     for k, stage in enumerate(p.stages, start=1):
         if k > 1:

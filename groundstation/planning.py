@@ -350,10 +350,6 @@ def plan(old: Formation, new: Formation, duration_s: float, keep_order: bool = F
         raise ConfigError(f"{new.file}: its helicopters {sorted(new.roles)} are not the flight's {sorted(old.roles)}")
     limit = new.min_separation_m
     candidates: list[tuple[str, Formation, dict[int, int]]] = [("direct", new, {s: s for s in new.roles})]
-    if not keep_order:
-        owner = reassignment(old, new)
-        if any(k != h for k, h in owner.items()):
-            candidates.append(("reassigned", relabel(new, owner), owner))
     tried: list[tuple[str, float]] = []
     best: Plan | None = None
 
@@ -369,10 +365,16 @@ def plan(old: Formation, new: Formation, duration_s: float, keep_order: bool = F
             best = p
         return p
 
-    plans = [consider(kind, target, owner, {}) for kind, target, owner in candidates]
-    for p in plans:
-        if p.closest_m >= limit + PLAN_MARGIN_M:
-            return _with_tried(p, tried)
+    plans = [consider("direct", new, candidates[0][2], {})]
+    if plans[0].closest_m >= limit + PLAN_MARGIN_M:
+        return _with_tried(plans[0], tried)  # the usual case: nothing more to compute
+    if not keep_order:
+        owner = reassignment(old, new)
+        if any(k != h for k, h in owner.items()):
+            candidates.append(("reassigned", relabel(new, owner), owner))
+            plans.append(consider("reassigned", candidates[-1][1], owner, {}))
+            if plans[-1].closest_m >= limit + PLAN_MARGIN_M:
+                return _with_tried(plans[-1], tried)
     for kind, target, owner in candidates:
         layers = _layer_heights(old, target, duration_s)
         name = "height layers" if kind == "direct" else "reassigned, height layers"
