@@ -1,6 +1,8 @@
 """``heliform-gcs``: the ground station's command line.
 
     heliform-gcs fly [SCENARIO] [--out DIR] [--realtime] [--duration S] [--seed N] [--base-port N]
+                     [--speedup X] [--gcs-out ADDR]
+    heliform-gcs campaign SCENARIO --seeds 1-100 [--jobs N] [--out DIR] [--scheduler tcp://HOST:8786]
     heliform-gcs status [--json] [--watch]
     heliform-gcs assign SYSID --scheme l-alpha --leader 1 --params 4,-150,0,0 [--transition S]
     heliform-gcs reconfigure FORMATION.yaml [--transition S] [--keep-order] [--dry-run]
@@ -39,13 +41,61 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
+    fly.add_argument("--no-plots", action="store_true", help="no trajectories.png and errors.png after the flight")
     fly.add_argument(
         "--base-port",
         type=int,
         metavar="N",
         help="vehicle K listens on N+K, companion K on N+140+K (default: 14560, or a free block when that is taken)",
     )
+    fly.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot"),
+        help="the SITL's autopilot profile (default: the scenario's autopilot key, else px4)",
+    )
+    fly.add_argument(
+        "--output",
+        choices=("actuators", "attitude"),
+        help="what the companions send: rotor commands or attitude targets (default: the scenario's output key, "
+        "else actuators)",
+    )
+    fly.add_argument(
+        "--speedup",
+        type=float,
+        metavar="X",
+        help="lockstep: pace the flight at X times real time (1: watch it live; default: as fast as it goes)",
+    )
+    fly.add_argument(
+        "--gcs-out",
+        default=None,
+        metavar="ADDR",
+        help="a copy of the flight's telemetry for your ground station (default udpout:127.0.0.1:14550, "
+        "where MAVProxy's --master=udpin:127.0.0.1:14550 listens; none: no copy)",
+    )
     add_signing_arguments(fly)
+
+    cp = sub.add_parser("campaign", help="fly many seeded flights of a scenario and tabulate them")
+    cp.add_argument("scenario", help="scenario YAML (its campaign: key bounds the start offsets; docs/campaigns.md)")
+    cp.add_argument("--seeds", required=True, metavar="A-B", help="the seeds: 1-100, 7, or 1,5,10-12")
+    cp.add_argument("--jobs", type=int, default=1, metavar="N", help="flights side by side on this machine (default 1)")
+    cp.add_argument(
+        "--out", metavar="DIR", help="the campaign's folder (default campaigns/SCENARIO; the same folder resumes)"
+    )
+    cp.add_argument("--duration", type=float, metavar="S", help="simulated seconds a flight (default: the scenario's)")
+    cp.add_argument(
+        "--base-port",
+        type=int,
+        metavar="N",
+        help="the first flight's port block (vehicle K on N+K, companion K on N+140+K); the next ones follow it "
+        "(default: free blocks)",
+    )
+    cp.add_argument(
+        "--scheduler",
+        metavar="tcp://HOST:8786",
+        help="run the flights on this dask.distributed scheduler's workers instead (pip install 'heliform[campaign]')",
+    )
+    cp.add_argument("--retry-failed", action="store_true", help="fly again the seeds whose row says failed")
+    cp.add_argument("--no-progress", action="store_true", help="no progress bar")
 
     def flight_args(p):
         p.add_argument("--flight", metavar="DIR", help="the run folder of the flight (default: runs/latest)")
@@ -176,6 +226,20 @@ def _main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "fly":
             return _fly(args)
+        if args.command == "campaign":
+            from groundstation.campaign import run_campaign
+
+            return run_campaign(
+                args.scenario,
+                args.seeds,
+                out=args.out,
+                jobs=args.jobs,
+                duration=args.duration,
+                base_port=args.base_port,
+                scheduler=args.scheduler,
+                retry_failed=args.retry_failed,
+                progress=not args.no_progress,
+            )
         if args.command == "plot":
             return _plot(args.tlog, args.out)
         if args.command == "keygen":
@@ -227,17 +291,31 @@ def _fly(args) -> int:
 
     signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
-    from groundstation.flight import FlightError, fly, run_folder
+    from groundstation.flight import GCS_OUT_DEFAULT, FlightError, fly, parse_gcs_out, run_folder
     from groundstation.formation import formation_of
 
     scenario = load_scenario(args.scenario)
+    scenario = scenario.with_changes(
+        autopilot=args.autopilot or scenario.autopilot, output=args.output or scenario.output
+    )
+    if scenario.autopilot == "ardupilot" and scenario.output == "actuators":
+        raise ValueError("autopilot ardupilot takes no actuator controls: fly it with --output attitude")
     formation = formation_of(scenario)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be > 0 (got {args.duration})")
+    if args.speedup is not None:
+        if args.realtime:
+            raise ValueError("--speedup paces a lockstep flight; leave out --realtime (a real-time flight runs at 1x)")
+        if not (math.isfinite(args.speedup) and args.speedup > 0):
+            raise ValueError(f"--speedup must be a number > 0 (got {args.speedup:g})")
+    gcs_out = GCS_OUT_DEFAULT if args.gcs_out is None else args.gcs_out
+    forward = parse_gcs_out(gcs_out)  # a bad address fails here, before anything starts
     out = run_folder(args.out)
+    clock = "real time" if args.realtime else "lockstep" + (f" at {args.speedup:g}x" if args.speedup else "")
+    watch = f"; telemetry also to udpout:{forward[0]}:{forward[1]}" if forward is not None else ""
     print(
-        f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, "
-        f"{'real time' if args.realtime else 'lockstep'}), logs in {out}",
+        f"heliform-gcs: flying {scenario.name} ({len(scenario.sysids)} helicopters, {clock}; "
+        f"autopilot {scenario.autopilot}, output {scenario.output}), logs in {out}{watch}",
         flush=True,
     )
     try:
@@ -252,12 +330,14 @@ def _fly(args) -> int:
             signing_key=args.signing_key,
             allow_unsigned_readonly=args.allow_unsigned_readonly,
             base_port=args.base_port,
+            gcs_out=gcs_out,
+            speedup=args.speedup,
         )
     except FlightError as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)
         return 1
     print(print_table(summary))
-    status = _plot(str(out / "flight.tlog"), str(out), quiet=True)
+    status = 0 if args.no_plots else _plot(str(out / "flight.tlog"), str(out), quiet=True)
     if summary["interrupted"]:
         print("heliform-gcs: interrupted; every process stopped, logs kept", file=sys.stderr)
         return 130
