@@ -159,6 +159,7 @@ def summarize(
         per[str(s)] = entry
     min_dist = None
     breach_list: list[dict] = []
+    rows: list = []
     states = out_dir / "states.bin"
     steps = 0
     if states.exists():
@@ -175,6 +176,7 @@ def summarize(
             for f in flown:
                 limit[t >= f["from_s"]] = f["min_separation_m"]
             breach_list = breaches(t, dist, pair, limit, ids)
+            rows = _rows(header, rec, scenario, formation, g1)
     for f in flown:  # each formation's errors and closest pass over its own span
         f["helicopters"] = {}
         for s in scenario.sysids:
@@ -216,6 +218,7 @@ def summarize(
         "breaches": breach_list,
         "gust_s": [g0, g1] if gust is not None else None,
         "helicopters": per,
+        "rows": rows,
     }
 
 
@@ -239,6 +242,16 @@ def _formations(record, formation, sim_time_s: float | None) -> list[dict]:
     for a, b in zip(flown, [*flown[1:], None], strict=True):
         a["to_s"] = b["from_s"] if b is not None else end
     return flown
+
+
+def _rows(header: dict, rec: np.ndarray, scenario, formation, gust_end_s: float) -> list:
+    """Row-by-row errors (groundstation/rows.py) after convergence: after the
+    gust, or after the first third of a flight without one; at 50 Hz."""
+    from groundstation.rows import rows_of_flight
+
+    after = gust_end_s if math.isfinite(gust_end_s) else scenario.duration_s / 3.0
+    stride = max(1, round(scenario.control_rate_hz / 50.0))
+    return rows_of_flight(header, rec, formation.roles, scenario.params, after, stride)
 
 
 def _role_name(formation, s: int) -> str:
@@ -277,6 +290,14 @@ def print_table(summary: dict) -> str:
             f"{f('after_gust', 'rms_m'):>9} {f('after_gust', 'max_m'):>9} "
             f"{cu.get('median', math.nan):10.0f} {cu.get('p99', math.nan):7.0f} "
             f"{h.get('deadline_misses', 0):6d}"
+        )
+    for row in summary.get("rows", []):
+        amp = row["amplification"]
+        peak = "-" if row["peak_m"] is None else f"{row['peak_m']:.3f}"
+        rms = "-" if row["rms_m"] is None else f"{row['rms_m']:.3f}"
+        lines.append(
+            f"row {row['row']} ({len(row['helicopters'])} helicopters): peak {peak} m, RMS {rms} m after convergence"
+            + ("" if amp is None else f", {amp:.2f}x the row ahead")
         )
     md = summary.get("min_distance")
     if md:

@@ -14,6 +14,8 @@
 * ``separation.png``: the closest pair of helicopters over time against the
   formation's ``min_separation_m`` (from the run folder's summary or flight
   file, when there), the formation changes shaded, breaches in red.
+* ``rows.png`` (a mesh of two rows or more, from the summary's ``rows``):
+  each row's peak and RMS error to its own leaders, and the amplification.
 
 Needs matplotlib (the ``plot`` extra).
 """
@@ -114,7 +116,36 @@ def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:
     context = _flight_context(tlog.parent)
     plan = plan_view(plt, t, pos, ids, leader_links(messages), out_dir / "plan.png")
     sep = separation_plot(plt, t, pos, ids, context, out_dir / "separation.png")
-    return [traj, err, plan, sep]
+    out = [traj, err, plan, sep]
+    if len(context.get("rows") or []) > 1:  # a mesh: its row-by-row errors (summary.json)
+        out.append(rows_plot(plt, context["rows"], out_dir / "rows.png"))
+    return out
+
+
+def rows_plot(plt, rows: list[dict], path: Path) -> Path:
+    """Peak and RMS error of each row after convergence, against its own
+    leaders, with the amplification from the row ahead (the summary's rows)."""
+    r = [row["row"] for row in rows]
+    peak = [row.get("peak_m") or 0.0 for row in rows]
+    rms = [row.get("rms_m") or 0.0 for row in rows]
+    fig, ax = plt.subplots(figsize=(max(5, 0.6 * len(r) + 3), 3.8))
+    x = np.arange(len(r))
+    ax.bar(x - 0.2, peak, 0.4, label="peak after convergence")
+    ax.bar(x + 0.2, rms, 0.4, label="RMS after convergence")
+    for k, row in enumerate(rows):
+        amp = row.get("amplification")
+        if amp is not None:
+            ax.annotate(f"x{amp:.2f}", (x[k] - 0.2, peak[k]), ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(x, [f"{v}\n({len(row['helicopters'])})" for v, row in zip(r, rows, strict=True)])
+    ax.set_xlabel("row (helicopters in it)")
+    ax.set_ylabel("error to its own leaders [m]")
+    ax.set_title("Row by row: peak error and its amplification from the row ahead")
+    ax.legend(fontsize=8, loc="lower right")
+    ax.grid(True, axis="y", lw=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def positions(messages) -> tuple[np.ndarray, np.ndarray, list[int]]:

@@ -143,7 +143,7 @@ def test_fly_exits_3_on_a_breach(monkeypatch, tmp_path, capsys):
 @pytest.mark.parametrize("n", [48])
 def test_plots_of_a_48_helicopter_formation_render(tmp_path, n):
     """A synthetic tlog of a generated 48-helicopter triangle flying north
-    (positions at 10 Hz, the companions' leaders): the four figures render."""
+    (positions at 10 Hz, the companions' leaders) and its rows: the five figures render."""
     import math
 
     from companion.mav.codec import Codec, mav
@@ -168,7 +168,15 @@ def test_plots_of_a_48_helicopter_formation_render(tmp_path, n):
                 for name, value in (("role", role.scheme), *zip(("lead1", "lead2"), role.leaders, strict=False)):
                     log.write(companion.encode(mav.MAVLink_named_value_int_message(t_ms, name.encode(), int(value))))
     log.close()
-    (tmp_path / "flight.json").write_text(json.dumps({"min_separation_m": f.min_separation_m}))
+    # The summary's row-by-row errors of that mesh (nine rows), from made-up error series.
+    import numpy as np
+
+    from groundstation.rows import depths, row_summary
+
+    t = np.arange(0.0, 10.0, 0.1)
+    errors = {s: 0.05 * (1 + s % 3) * np.abs(np.sin(t + s)) for s in f.roles if s != f.leader}
+    rows = row_summary(t, errors, depths(f.roles), 2.0)
+    (tmp_path / "summary.json").write_text(json.dumps({"min_separation_m": f.min_separation_m, "rows": rows}))
     paths = render(tmp_path / "flight.tlog")
-    assert [p.name for p in paths] == ["trajectories.png", "errors.png", "plan.png", "separation.png"]
+    assert [p.name for p in paths] == ["trajectories.png", "errors.png", "plan.png", "separation.png", "rows.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
