@@ -43,6 +43,7 @@ import numpy as np
 from companion.config.loader import load_yaml
 from companion.config.scenario import Scenario, load_scenario
 from companion.mav.protocol import COMPANION_PORT_OFFSET
+from groundstation.flight import EXIT_BREACH
 from groundstation.formation import formation_of
 
 # The start offsets' own random stream: apart from the simulator's, whose
@@ -51,6 +52,9 @@ from groundstation.formation import formation_of
 START_STREAM = 0x68656C69
 GUST_TAIL_S = 5.0  # the gust peak counts this long after the gust ends: the error lags the force
 MAX_SEEDS = 100_000
+# A row's status for a flight flown to its end: "breach" (it came closer than
+# min_separation_m) is a result, in the tables with the others.
+FLOWN = ("ok", "breach")
 PORT_RETRIES = 3  # a port block taken meanwhile (another program): another block, this many times
 
 
@@ -181,11 +185,13 @@ def fly_one(spec: FlightSpec, register: Callable[[subprocess.Popen | None], None
             row["status"] = "interrupted"
             row["failure"] = "interrupted"
             return row
-        if code != 0:
+        # fly's 3 is a flight that flew to its end and breached separation:
+        # a result of the seed, counted in its own column, not a failure.
+        if code not in (0, EXIT_BREACH):
             row["failure"] = f"heliform-gcs fly exited with code {code}: {_tail(out / 'fly.log')}"
         row.update(flight_metrics(spec, out))
-        if code == 0 and row.get("failure") is None:
-            row["status"] = "ok"
+        if code in (0, EXIT_BREACH) and row.get("failure") is None:
+            row["status"] = "ok" if code == 0 else "breach"
     except Exception as exc:  # a row, never a crashed campaign
         row["failure"] = row.get("failure") or f"{type(exc).__name__}: {exc}"
     row["wall_s"] = time.monotonic() - t0
@@ -287,6 +293,7 @@ def flight_metrics(spec: FlightSpec, out: Path) -> dict:
             "min_separation_m": summary.get("min_separation_m"),
             "holds": sum(int(h.get("holds", 0)) for h in helis),
             "lockstep_misses": summary.get("lockstep_misses", 0),
+            "breaches": len(summary.get("breaches") or []),
             "failures": len(problems),
             "events": problems,
             "followers": followers,
@@ -308,6 +315,7 @@ ROW_COLUMNS = (
     "gust_peak_m",
     "min_distance_m",
     "holds",
+    "breaches",
     "failures",
     "lockstep_misses",
     "wall_s",
@@ -326,6 +334,7 @@ TABLE = (
     ("gust_peak_m", "gust peak error, worst follower [m]", "{:.3f}"),
     ("min_distance_m", "closest approach [m]", "{:.2f}"),
     ("holds", "holds", "{:.0f}"),
+    ("breaches", "separation breaches", "{:.0f}"),
     ("failures", "failures (companion exits, silences, simulator exit)", "{:.0f}"),
     ("wall_s", "wall time per flight [s]", "{:.1f}"),
 )
@@ -438,7 +447,7 @@ class Campaign:
         self._check_manifest()
         rows = self.read_rows()
         if self.retry_failed:
-            failed = [s for s, r in rows.items() if r.get("status") != "ok" and s in self.seeds]
+            failed = [s for s, r in rows.items() if r.get("status") not in FLOWN and s in self.seeds]
             for s in failed:
                 del rows[s]
             if failed:
@@ -479,7 +488,9 @@ class Campaign:
         self._append(row)
         if bar is not None:
             bar.update(row)
-        if row["status"] != "ok":
+        if row["status"] == "breach":
+            self.say(f"seed {row['seed']}: SEPARATION BREACH (closest {row.get('min_distance_m')} m)")
+        elif row["status"] != "ok":
             self.say(f"seed {row['seed']}: failed: {row.get('failure')}")
 
     def _register(self, proc: subprocess.Popen | None, holder: list) -> None:
@@ -691,7 +702,7 @@ def _value(row: dict, key: str):
 def distribution(rows: list[dict]) -> dict:
     """Per table quantity over the flights that ended well: count, mean,
     standard deviation, min, median, 95th percentile, max; and the counts."""
-    ok = [r for r in rows if r.get("status") == "ok"]
+    ok = [r for r in rows if r.get("status") in FLOWN]
     out: dict = {"flights": len(rows), "ok": len(ok), "failed": len(rows) - len(ok), "quantities": {}}
     for key, _, _ in table_rows(rows):
         v = np.array([_value(r, key) for r in ok if _value(r, key) is not None], dtype=float)
@@ -758,7 +769,7 @@ def plot_distributions(rows: list[dict], path: Path, name: str) -> Path:
     """Histograms of the worst follower's RMS and max error after settling,
     the gust peak and the closest approach, and each follower's RMS as a box
     plot. ImportError without matplotlib; ValueError with no flight to show."""
-    ok = [r for r in rows if r.get("status") == "ok"]
+    ok = [r for r in rows if r.get("status") in FLOWN]
     if not ok:
         raise ValueError("no flight ended well")
     import matplotlib
@@ -827,7 +838,7 @@ class CampaignProgress:
 
     def update(self, row: dict) -> None:
         self.done += 1
-        self.failed += row.get("status") != "ok"
+        self.failed += row.get("status") not in FLOWN
         self.show(force=True)
 
     def tick(self) -> None:

@@ -291,7 +291,7 @@ def _fly(args) -> int:
 
     signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
-    from groundstation.flight import GCS_OUT_DEFAULT, FlightError, fly, parse_gcs_out, run_folder
+    from groundstation.flight import EXIT_BREACH, GCS_OUT_DEFAULT, FlightError, fly, parse_gcs_out, run_folder
     from groundstation.formation import formation_of
 
     scenario = load_scenario(args.scenario)
@@ -351,7 +351,7 @@ def _fly(args) -> int:
             f"({first['distance_m']:.2f} m); see {out / 'summary.json'}",
             file=sys.stderr,
         )
-        return 3
+        return EXIT_BREACH
     return status
 
 

@@ -67,6 +67,7 @@ class TlogWriter:
         self._f.close()
 
 
+EXIT_BREACH = 3  # fly's exit code for a flight that flew but came closer than min_separation_m
 GCS_OUT_DEFAULT = "udpout:127.0.0.1:14550"  # where a user's ground station (MAVProxy, QGroundControl) listens
 
 
