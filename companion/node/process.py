@@ -77,6 +77,7 @@ class CompanionOptions:
     initial_role: Role | None = None
     known_sysids: tuple[int, ...] = ()
     signing: Signing | None = None  # MAVLink 2 signing on both links (docs/security.md)
+    timed_roles: tuple[tuple[float, Role], ...] = ()  # (simulated s, role) in time order: a planned schedule
     arm: bool = False  # arm the vehicle for the takeover (--arm)
     take_control: bool = False  # ask for the autopilot's offboard mode (--take-control)
     output: str = "actuators"  # or "attitude": SET_ATTITUDE_TARGET from the controller's plan
@@ -171,11 +172,13 @@ class Companion:
         # Lockstep's wait for leaders (``_leader_current``): what each leader
         # had published at our previous step, and how far two vehicles'
         # stamps of one step may differ (0: one clock for all).
-        self._prev_state_us: int | None = None
-        self._leader_seen: dict[int, dict[int, int]] = {}
+        self._step_us: int | None = None  # the step of the last wait, and its leaders' stamps
+        self._step_seen: dict[int, int] = {}
+        self._prev_seen: dict[int, int] = {}  # the leaders' stamps at the step before
         self._skew_us = round(0.5 * self.period * 1e6) if fleet.realism else 0
         self._next_heartbeat = 0.0
         self._reports = ReportClock(o.status_hz)
+        self._timed = list(o.timed_roles)
 
     # ------------------------------------------------------------ loop
 
@@ -212,10 +215,15 @@ class Companion:
         """One step from a fresh state: wait (lockstep), solve, command."""
         sup, step, v = self.sup, self.step, self.vehicle
         self.own_plan = None  # nothing to share unless this step solves
+        if self._timed and sup.role is not None:
+            self._timed_role()
         if sup.role is None:
             return
         if self.o.lockstep:
             self._wait_for_leaders()
+            if step.avoiding(v.t) and step.role.scheme != TRACK:
+                # The potential reads every peer's state: this step's, as for leaders.
+                self._wait_for_leaders(Role(step.role.scheme, tuple(sorted(self.net.peer_addr)), step.role.desired))
         stamp_ms = v.last_ms
         inputs = step.leader_inputs(v.t, self.net.peers, self.net.plans)
         if inputs is None:
@@ -293,19 +301,37 @@ class Companion:
         """Every leader's data young enough for a solve (the lockstep wait then asks for this step's)."""
         return self.step.leader_inputs(self.vehicle.t, self.net.peers, self.net.plans) is not None
 
-    def _wait_for_leaders(self) -> None:
+    def _timed_role(self) -> None:
+        """The roles a planned schedule gives this helicopter from this step's
+        time on (``--timed-roles``), taken before the step is solved and, in
+        lockstep, once the new leaders' states of this step are in: the same
+        step and the same numbers on every run."""
+        v = self.vehicle
+        while self._timed and v.t >= self._timed[0][0] - 0.5e-3:
+            _, role = self._timed.pop(0)
+            if self.o.lockstep:
+                self._wait_for_leaders(role)
+            try:
+                self._take(self.sup.offer(self.sup.validate(role), self.net.peers))
+            except RoleError as exc:
+                self.sup.refuse(exc)
+
+    def _wait_for_leaders(self, role: Role | None = None) -> None:
         """Lockstep: each leader's state of this step, for as long as that leader
         is alive (heard within ``lockstep_wait_s``). A wall-clock bound on the
         wait would let a slow start change the numbers; liveness does not."""
-        role, t_us, net = self.sup.role, self.vehicle.t_us, self.net
+        timed = role is not None
+        role, t_us, net = role or self.sup.role, self.vehicle.t_us, self.net
         if role.scheme == TRACK:
             return
-        seen = self._leader_seen.get(self._prev_state_us, {}) if self._prev_state_us is not None else {}
-        self._prev_state_us = t_us
+        if t_us != self._step_us:  # a new step (the wait may run more than once in one)
+            self._prev_seen = self._step_seen if self._step_us is not None else {}
+            self._step_us, self._step_seen = t_us, {}
+        seen = self._prev_seen
         while not self._stop:
             missing = [s for s in role.leaders if not self._leader_current(s, t_us, seen)]
             if not missing:
-                self._leader_seen = {t_us: {s: net.peers[s].t_us for s in role.leaders if s in net.peers}}
+                self._step_seen.update({s: net.peers[s].t_us for s in role.leaders if s in net.peers})
                 return
             if self._skew_us and any(net.peer_cstate.get(s) == VEHICLE_LOST for s in missing):
                 # A real fleet's leader with no vehicle state to publish (its
@@ -313,13 +339,14 @@ class Companion:
                 # decides. (An ideal fleet's lockstep waits on liveness alone,
                 # as a lost datagram there must not change a bit.)
                 self.sup.counters["lockstep_leader_lost"] += 1
-                self._leader_seen = {t_us: {s: net.peers[s].t_us for s in role.leaders if s in net.peers}}
+                self._step_seen.update({s: net.peers[s].t_us for s in role.leaders if s in net.peers})
                 return
             now = time.monotonic()
             if not all(net.alive(s, now, self.o.lockstep_wait_s) for s in missing):
                 self.sup.counters["lockstep_leader_misses"] += 1
                 return
-            net.subscribe(self.sup.wanted_leaders(), now)  # the first step: the stream may not be asked for yet
+            # The stream may not be asked for yet (the first step; a timed role's new leaders: now).
+            net.subscribe(self.sup.wanted_leaders() | set(role.leaders), now, force=timed)
             self._heartbeat(now)  # alive to those who wait for us in turn
             self._pump(0.05, network_only=True)
 
@@ -393,7 +420,7 @@ class Companion:
         if v.x is not None:
             sup.vehicle_link(v.alive(now, self.o.vehicle_timeout_s))
         if sup.role is not None or sup.pending_role is not None:
-            neighbours = set(net.peer_addr) if self.step.config.collision_weight > 0 else set()
+            neighbours = set(net.peer_addr) if self.step.avoiding(v.t) else set()
             net.subscribe(sup.wanted_leaders() | neighbours, now)
         net.expire(now)
         self._take(sup.pending_ready(net.peers))

@@ -58,7 +58,7 @@ def _write(path: Path, doc: object) -> Path:
 
 TOP_KEYS = (
     "autopilot, campaign, control_rate_hz, controller, duration_s, fleet, formation, ground_down_m, group_leader, "
-    "helicopter, home, name, output, path, schema, seed, uncertainty, vehicles, wind"
+    "helicopter, home, name, output, path, schedule, schema, seed, uncertainty, vehicles, wind"
 )
 CONTROLLER_KEYS = ", ".join(sorted(f.name for f in dataclasses.fields(ControllerConfig)))
 
