@@ -89,6 +89,9 @@ class CompanionOptions:
 # (PX4 MC_ROLL_P 6.5: 0.15 s); a set-point that far along the plan makes
 # the attitude flown the one the controller planned for now.
 ATTITUDE_LOOKAHEAD_S = 0.15
+# The last stretch of a flight with a known duration in which states that stop
+# coming end the run quietly (its end, not a lost link).
+END_WINDOW_S = 0.5
 HOVER_THRUST_RETRY_S = 1.0  # wall seconds between reads of the hover-thrust parameter
 
 
@@ -169,6 +172,7 @@ class Companion:
         self._sel.register(self._vehicle_fd, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
+        self._duration_s: float | None = None
         # Lockstep's wait for leaders (``_leader_current``): what each leader
         # had published at our previous step, and how far two vehicles'
         # stamps of one step may differ (0: one clock for all).
@@ -184,6 +188,7 @@ class Companion:
 
     def run(self, duration_s: float | None = None, wall_limit_s: float | None = None) -> dict:
         start = time.monotonic()
+        self._duration_s = duration_s
         if self.o.initial_role is not None:
             self._take(self.sup.offer(self.sup.validate(self.o.initial_role), self.net.peers))
         while not self._stop:
@@ -193,6 +198,11 @@ class Companion:
             # The simulator stops at t = duration without sending that state: the
             # last one a companion sees is one period earlier.
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
+                break
+            # In a real fleet the last state's stamp falls short of that by the
+            # autopilot's estimator latency and its clock's error: near the end,
+            # states that stop coming are the flight's end, not a lost link.
+            if self._ending(duration_s) and not self.vehicle.alive(now, self.o.vehicle_timeout_s):
                 break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 self.net.plan = self._plan_to_share()
@@ -210,6 +220,10 @@ class Companion:
             self.vehicle.repeated = False
             self._housekeeping(time.monotonic())
         return self.summary()
+
+    def _ending(self, duration_s: float | None) -> bool:
+        """Within the flight's last END_WINDOW_S of vehicle time."""
+        return duration_s is not None and self.vehicle.x is not None and self.vehicle.t >= duration_s - END_WINDOW_S
 
     def _control(self) -> None:
         """One step from a fresh state: wait (lockstep), solve, command."""
@@ -417,7 +431,7 @@ class Companion:
     def _housekeeping(self, now: float) -> None:
         sup, v, net = self.sup, self.vehicle, self.net
         self._heartbeat(now)
-        if v.x is not None:
+        if v.x is not None and not self._ending(self._duration_s):
             sup.vehicle_link(v.alive(now, self.o.vehicle_timeout_s))
         if sup.role is not None or sup.pending_role is not None:
             neighbours = set(net.peer_addr) if self.step.avoiding(v.t) else set()
