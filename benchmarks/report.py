@@ -139,6 +139,14 @@ SECTIONS = {
         '"command-to-summary" is the wall time of the whole command; "flying" the part from the start gate '
         "to the last step.",
     ),
+    "profile": (
+        "Where a step goes, per process (`python benchmarks/step_profile.py`)",
+        "python benchmarks/step_profile.py --duration 20",
+        "The default flight for 20 simulated seconds with the sampling profiler py-spy (the `profile` extra) "
+        "attached to every process once it flies: per process kind, µs per simulated step in each category "
+        "and its share of the process's busy time. With `--profile-before DIR` (a checkout of an older "
+        "commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code follows.",
+    ),
     "acados": (
         "The same OCP solved by acados (`python -m benchmarks.acados.compare`)",
         "python -m benchmarks.acados.compare --quick",
@@ -163,6 +171,7 @@ of the same table.
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python benchmarks/report.py", description=__doc__.splitlines()[0])
     ap.add_argument("--skip", action="append", default=[], choices=sorted(SECTIONS), help="leave a section out")
+    ap.add_argument("--profile-before", metavar="DIR", help="also profile the checkout in DIR (before-and-after)")
     ap.add_argument("--out", default=str(DOC), help=f"the document to write (default {DOC.relative_to(ROOT)})")
     args = ap.parse_args(argv)
     parts = [HEADER]
@@ -173,6 +182,10 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"running: {title}", file=sys.stderr)
             out, wall = default_flight(work) if cmd is None else run(cmd, ROOT)
+            if key == "profile" and args.profile_before:
+                old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
+                out = f"after (this tree):\n{out}\n\nbefore ({args.profile_before}):\n{old}"
+                wall += old_wall
             shown = cmd or "heliform-gcs fly   # three times"
             parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{stamp(wall)}\n\n```text\n{out}\n```\n")
     text = "\n".join(parts)

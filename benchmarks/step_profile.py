@@ -1,6 +1,10 @@
 """Where a simulated step's time goes, per process, in a real lockstep flight.
 
-    python benchmarks/step_profile.py [SCENARIO] [--duration 20] [--rate 250]
+    python benchmarks/step_profile.py [SCENARIO] [--duration 20] [--rate 250] [--tree DIR]
+
+``--tree DIR`` flies the code of another checkout (e.g. an older commit from
+``git worktree add --detach DIR COMMIT``), for a before-and-after profile
+with the same profiler in the same window.
 
 Flies the scenario with ``heliform-gcs fly`` as a user would, and once it is
 flying attaches the sampling profiler py-spy (the ``profile`` extra) to the
@@ -67,14 +71,16 @@ def kind(name: str) -> str:
     return "companion" if name.startswith("companion") else name
 
 
-def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port: int) -> dict:
+def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port: int, tree: Path = ROOT) -> dict:
     spy = shutil.which("py-spy")
     if spy is None:
         raise SystemExit("step_profile: py-spy is not installed (pip install -e '.[profile]')")
     out = folder / "flight"
     cmd = [sys.executable, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out)]
     cmd += ["--no-progress", "--duration", str(duration), "--base-port", str(base_port)]
-    fly = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    # ``python -m`` imports from its working folder first, and the children
+    # inherit it: the flight runs the tree's code.
+    fly = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     info_path = out / "flight.json"
     info: dict = {}
     # Attach once the flight flies: the kernels' load and the role handshake
@@ -174,14 +180,17 @@ def table(result: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("scenario", nargs="?", default=str(DEFAULT_SCENARIO))
+    ap.add_argument("scenario", nargs="?", help="scenario YAML (default: the tree's configs/paper_triangle6.yaml)")
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
     ap.add_argument("--rate", type=int, default=250, help="samples per second per process (default 250)")
     ap.add_argument("--base-port", type=int, default=31000, help="the flight's port block (default 31000)")
+    ap.add_argument("--tree", metavar="DIR", default=str(ROOT), help="fly this checkout's code (default: this one)")
     ap.add_argument("--json", metavar="FILE", help="also write the raw counts here")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        result = profile(Path(args.scenario), args.duration, args.rate, Path(tmp), args.base_port)
+        tree = Path(args.tree).resolve()
+        scenario = Path(args.scenario).resolve() if args.scenario else tree / DEFAULT_SCENARIO.relative_to(ROOT)
+        result = profile(scenario, args.duration, args.rate, Path(tmp), args.base_port, tree)
     print(table(result))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
