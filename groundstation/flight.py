@@ -686,6 +686,11 @@ def _fly(
         _mark(info_path, flight_info, "flying")
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
+        # The flight's time: the companions stamp their status on the group
+        # clock. A real board's time_boot_ms is its own time since boot,
+        # minutes off the flight's; it is the flight's time only in a fleet
+        # whose boards share one clock.
+        vehicle_clock = not (scenario.fleet.realism and scenario.fleet.clocks)
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
         watch.tty = bar is not None and bar.tty
         next_look = 0.0
@@ -702,12 +707,15 @@ def _fly(
             for m in link.drain(0.2):
                 kind = m.get_type()
                 if kind == "LOCAL_POSITION_NED":
-                    t_sim = max(t_sim, m.time_boot_ms / 1000.0)
+                    if vehicle_clock:
+                        t_sim = max(t_sim, m.time_boot_ms / 1000.0)
                     continue
                 if m.get_srcComponent() != COMPANION_COMPID:
                     if kind == "STATUSTEXT":
                         watch.text(m, t_sim)
                     continue
+                if kind.startswith("NAMED_VALUE"):
+                    t_sim = max(t_sim, m.time_boot_ms / 1000.0)
                 watch.heard_from(m, t_sim)
                 if kind == "NAMED_VALUE_FLOAT" and m.name == "ferr_m" and m.get_srcSystem() != formation.leader:
                     errs[m.get_srcSystem()] = m.value

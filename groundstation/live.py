@@ -157,12 +157,20 @@ def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
                         row["mode"] = _mode_name(m)
                         row["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                     elif kind == "LOCAL_POSITION_NED":
-                        row["t_s"] = m.time_boot_ms / 1000.0
+                        row["vehicle_t_s"] = m.time_boot_ms / 1000.0
                 elif kind in ("NAMED_VALUE_FLOAT", "NAMED_VALUE_INT"):
                     row.setdefault("companion", {})[m.name] = m.value
                     row["companion_seen"] = time.monotonic()
+                    row["companion_t_s"] = m.time_boot_ms / 1000.0
         now = time.monotonic()
         for row in rows.values():
+            # The flight's time is the companion's: it stamps its status on
+            # the group clock. A real autopilot's time_boot_ms is its own
+            # board's time since boot, minutes off another's; it is the
+            # time only where no companion reports.
+            vehicle_t, companion_t = row.pop("vehicle_t_s", None), row.pop("companion_t_s", None)
+            if companion_t is not None or vehicle_t is not None:
+                row["t_s"] = companion_t if companion_t is not None else vehicle_t
             for key in ("vehicle_seen", "companion_seen"):
                 if key in row:
                     row[key.replace("_seen", "_age_s")] = round(now - row.pop(key), 2)
