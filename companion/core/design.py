@@ -65,6 +65,7 @@ class ControllerConfig:
     leader_forecast: str = "horizon"
     horizon_share_every: int = 1  # a plan goes out with every k-th state (bandwidth: docs/protocol.md)
     horizon_max_age_s: float = 0.1  # an older plan is stale: constant velocity instead
+    horizon_smoothing_s: float = 0.01  # the shared plan low-passed in time (core/plan.py blend_plan); 0: off
     # With horizon forecasts: the velocity reference of the state regularization
     # is the slot's (the leaders' frame turning at their planned yaw rate).
     slot_velocity: bool = True
@@ -97,6 +98,7 @@ class ControllerConfig:
             "w_rate",
             "collision_weight",
             "horizon_growth_rate",
+            "horizon_smoothing_s",
         )
         for name in nonneg:
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0.0):

@@ -148,6 +148,35 @@ def fit_plan(t_s: float, states: np.ndarray, dtau: float) -> Plan | None:
     return Plan(float(t_s), float(duration), _fit_matrix(n1) @ data)
 
 
+def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_gap_s: float) -> Plan | None:
+    """``new`` low-passed against ``prev``: the plan shared, smoothed in
+    time with time constant ``time_constant_s`` (0: ``new`` as it is).
+
+    A noisy state makes every solve's plan jump a little; a follower that
+    forecasts from the plan adds those jumps to the ones of its own state,
+    and down a chain of followers the plans' jumps add up (in a six-long
+    line on RTK navigation, enough to make the last controller's residual
+    diverge). The blend moves the shape of the plan, not where it starts: a
+    follower anchors each forecast on the leader's measured state. ``prev``
+    is re-expressed on ``new``'s span (sampled and refitted; past its end it
+    goes on at its final rate), then the control points are averaged with
+    weight ``1 - exp(-dt / time_constant_s)`` on the new one, dt the time
+    between the two plans. A ``prev`` more than ``max_gap_s`` older (a
+    hold, a lost step) or none: ``new``."""
+    if new is None or prev is None or time_constant_s <= 0.0:
+        return new
+    dt = new.t_s - prev.t_s
+    if not 0.0 < dt <= max_gap_s:
+        return new
+    n1 = 2 * N_POINTS + 1
+    tau = np.arange(n1) * (new.duration_s / (n1 - 1))
+    old, _, _ = prev.sample(new.t_s - prev.t_s + tau)
+    # Yaw is continuous within a plan, not between two: the same branch as new's.
+    old[:, 3] += 2.0 * math.pi * round((new.points[0, 3] - old[0, 3]) / (2.0 * math.pi))
+    w = 1.0 - math.exp(-dt / time_constant_s)
+    return Plan(new.t_s, new.duration_s, w * new.points + (1.0 - w) * (_fit_matrix(n1) @ old))
+
+
 @njit
 def _curve_at(c, T, tau, val, rate, acc):
     """[p (3), yaw] of the power-basis curve ``c`` (n+1, 4) of duration T at
@@ -224,4 +253,14 @@ def plan_forecast(
     return nodes, rates
 
 
-__all__ = ["DEGREE", "MIN_DURATION_S", "N_POINTS", "Plan", "bernstein", "fit_plan", "plan_forecast", "rollout_into"]
+__all__ = [
+    "DEGREE",
+    "MIN_DURATION_S",
+    "N_POINTS",
+    "Plan",
+    "bernstein",
+    "blend_plan",
+    "fit_plan",
+    "plan_forecast",
+    "rollout_into",
+]

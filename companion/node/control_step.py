@@ -23,7 +23,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
 from companion.core.path import VirtualLeader
-from companion.core.plan import Plan, fit_plan, plan_forecast
+from companion.core.plan import Plan, blend_plan, fit_plan, plan_forecast
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -93,6 +93,7 @@ class ControlStep:
         self.u_trim = params.hover_input.copy()
         self.avoid_until: float | None = None  # the collision potential is on until then (a transition)
         self._sep: float | None = None
+        self._plan: Plan | None = None  # the last plan shared (smoothed: blend_plan)
 
     # ------------------------------------------------------------ roles
 
@@ -186,7 +187,9 @@ class ControlStep:
         if self.controller is None or self.config.leader_forecast != "horizon":
             return None
         dtau, states = self.controller.planned_states(x)
-        return fit_plan(t, states, dtau)
+        c = self.config
+        self._plan = blend_plan(self._plan, fit_plan(t, states, dtau), c.horizon_smoothing_s, c.horizon_max_age_s)
+        return self._plan
 
     def _config(self) -> ControllerConfig:
         if self.avoid_until is None:

@@ -12,7 +12,7 @@ from companion.core.design import ControllerConfig, make_problem
 from companion.core.dynamics import f_c
 from companion.core.formation import L_ALPHA, L_L
 from companion.core.path import PathSpec, VirtualLeader
-from companion.core.plan import N_POINTS, Plan, bernstein, fit_plan, plan_forecast, rollout_into
+from companion.core.plan import N_POINTS, Plan, bernstein, blend_plan, fit_plan, plan_forecast, rollout_into
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 
@@ -114,6 +114,45 @@ def test_plan_refuses_what_it_cannot_be():
     bad = np.zeros((21, NX))
     bad[3, 0] = math.nan
     assert fit_plan(0.0, bad, 0.05) is None
+
+
+def _straight(t0: float, offset: float = 0.0, yaw_turns: int = 0) -> Plan:
+    """A plan at 1.5 m/s north and 0.2 rad/s of yaw from t0 (a straight line
+    in time, so sampling past its end loses nothing)."""
+    taus = 0.05 * np.arange(21)
+    states = np.zeros((21, NX))
+    states[:, 0] = 1.5 * (t0 + taus) + offset
+    states[:, 3] = 1.5
+    states[:, 8] = 0.2 * (t0 + taus) + 2 * math.pi * yaw_turns
+    return fit_plan(t0, states, 0.05)
+
+
+def test_blending_the_same_trajectory_changes_nothing():
+    # Reference: the new plan itself, when the previous one is the same
+    # motion planned a step earlier (and on another branch of yaw): equal to
+    # the least-squares fit's rounding, 1e-9.
+    blended = blend_plan(_straight(10.0, yaw_turns=1), _straight(10.01), 0.01, 0.1)
+    np.testing.assert_allclose(blended.points, _straight(10.01).points, atol=1e-9)
+
+
+def test_blend_moves_the_shape_by_the_first_order_weight():
+    # Reference, analytic: a previous plan 0.2 m ahead moves every control
+    # point by (1 - w) 0.2 m with w = 1 - exp(-dt / T) (dt 0.01 s, T 0.03 s).
+    prev, new = _straight(10.0, offset=0.2), _straight(10.01)
+    w = 1.0 - math.exp(-0.01 / 0.03)
+    blended = blend_plan(prev, new, 0.03, 0.1)
+    np.testing.assert_allclose(blended.points[:, 0] - new.points[:, 0], (1.0 - w) * 0.2, atol=1e-9)
+    np.testing.assert_allclose(blended.points[:, 1:], new.points[:, 1:], atol=1e-9)
+    assert blended.t_s == new.t_s and blended.duration_s == new.duration_s
+
+
+def test_blend_starts_afresh_after_a_gap_or_when_off():
+    prev, new = _straight(10.0, offset=0.2), _straight(10.5)
+    assert blend_plan(prev, new, 0.03, 0.1) is new  # 0.5 s apart: a hold, not a step
+    off = _straight(10.01)
+    assert blend_plan(prev, off, 0.0, 0.1) is off
+    assert blend_plan(None, off, 0.03, 0.1) is off and blend_plan(prev, None, 0.03, 0.1) is None
+    assert blend_plan(_straight(10.02), off, 0.03, 0.1) is off  # an older "new": nothing to blend
 
 
 @pytest.mark.parametrize("scheme", [L_ALPHA, L_L])
