@@ -35,7 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.config.fleet import FleetSpec
+from companion.config.fleet import FleetSpec, VehicleOverrides
 from companion.core.geodesy import GeoPoint, LocalFrame
 
 
@@ -108,6 +108,7 @@ class Sensors:
         self.epoch_us = round(spec.epoch_unix_s * 1e6)
         self.home = LocalFrame(GeoPoint(*home))
         self.nav = [spec.nav_for(s) for s in self.sysids]
+        self.gps_time = [spec.vehicles.get(s, VehicleOverrides()).gps_time for s in self.sysids]
         self.vehicles: list[_Vehicle] = []
         for s in self.sysids:
             o = spec.vehicles.get(s)
@@ -155,6 +156,8 @@ class Sensors:
         """SYSTEM_TIME's (Unix µs, time since boot ms) at simulated time t."""
         v = self.vehicles[i]
         boot_ms = v.boot_us(t) // 1000
+        if not self.gps_time[i]:  # no GPS time on this board: MAVLink's 0, "unknown"
+            return 0, boot_ms
         return v.unix_us_at_boot_ms(boot_ms, self.epoch_us), boot_ms
 
     def online(self, i: int) -> bool:

@@ -107,14 +107,15 @@ class VehicleOverrides:
     unix_error_ms: float | None = None
     origin_offset_m: tuple[float, float, float] | None = None
     nav: str | None = None
+    gps_time: bool = True  # False: SYSTEM_TIME carries no Unix time (its companion syncs by TIMESYNC)
 
 
 @dataclass(frozen=True)
 class CompanionFrame:
     """How companions bring telemetry to the group's frame and time.
 
-    ``clock``: ``gps`` (SYSTEM_TIME's Unix time; TIMESYNC with the group
-    leader's companion where a vehicle has none) or ``boot`` (time since
+    ``clock``: ``gps`` (SYSTEM_TIME's Unix time; TIMESYNC with the
+    companions that have it where a vehicle has none) or ``boot`` (time since
     boot as it comes: all boards one clock). ``frame``: ``group`` (every
     position converted to the frame at the scenario's ``home``) or ``local``
     (LOCAL_POSITION_NED as it comes: all origins one). ``position_gain`` /
@@ -248,6 +249,7 @@ def parse_fleet(raw: Any, file: str, sysids: set[int]) -> FleetSpec:
                 v.number("unix_error_ms", None) if v.has("unix_error_ms") else None,
                 v.numbers("origin_offset_m", 3) if v.has("origin_offset_m") else None,
                 v.string("nav", choices=tuple(NAV_PRESETS)) if v.has("nav") else None,
+                v.boolean("gps_time", True),
             )
             v.done()
     values["vehicles"] = overrides

@@ -11,12 +11,17 @@ group is stamped on the group clock instead:
   drift (tens of ppm) moves the mapping by tens of µs per second: each
   SYSTEM_TIME renews it. A reboot (``time_boot_ms`` going back) drops it
   until the next SYSTEM_TIME.
-* **TIMESYNC** (``TimeSync``): where a vehicle has no GPS time, its companion
-  estimates the offset of a reference companion's clock with MAVLink's
-  TIMESYNC exchange: ``ts1`` our clock when sent, ``tc1`` theirs when
-  answered, our clock ``t3`` when the answer came; offset ``tc1 - (ts1 +
-  t3) / 2``, uncertain by half the round trip, so the sample of the shortest
-  round trip in a window is kept. Its clock is injectable (tests).
+* **TIMESYNC** (``TimeSync``): where a vehicle has no GPS time (its
+  SYSTEM_TIME carries Unix time 0, or it sends none), its companion
+  estimates the offset of its board's clock from GPS time with MAVLink's
+  TIMESYNC exchange with the companions that have it: ``ts1`` our board's
+  time when sent, ``tc1`` their GPS time when answered, our board's time
+  ``t3`` when the answer came; offset ``tc1 - (ts1 + t3) / 2``, uncertain by
+  half the round trip, so the samples of the shortest round trip in a
+  window are kept (their median). A companion knows its board's time only
+  from the stamps of its telemetry, so the offset is good to about one
+  telemetry period (10 ms at 100 Hz), against about a millisecond from GPS
+  time. Its clock is injectable (tests).
 """
 
 from __future__ import annotations
@@ -33,17 +38,21 @@ class GpsClock:
 
     def __init__(self, epoch_us: int) -> None:
         self.epoch_us = int(epoch_us)
-        self.offset_us: int | None = None  # Unix µs minus board µs
+        self.offset_us: int | None = None  # Unix µs minus board µs, from SYSTEM_TIME
+        self.sync_offset_us: int | None = None  # the same from TIMESYNC, where SYSTEM_TIME has no Unix time
         self.last_boot_ms = -1
         self.updates = 0
+        self.no_gps_time = False  # a SYSTEM_TIME came without Unix time
 
     def system_time(self, unix_us: int, boot_ms: int) -> bool:
         """One SYSTEM_TIME; True if it shows a reboot (the board clock went back)."""
         rebooted = self.last_boot_ms >= 0 and boot_ms + REBOOT_BACK_MS < self.last_boot_ms
         self.last_boot_ms = boot_ms
-        if unix_us <= 0:  # no GPS time (yet): no mapping
+        if unix_us <= 0:  # no GPS time (yet): no mapping from SYSTEM_TIME
             self.offset_us = None
+            self.no_gps_time = True
             return rebooted
+        self.no_gps_time = False
         self.offset_us = int(unix_us) - int(boot_ms) * 1000
         self.updates += 1
         return rebooted
@@ -51,13 +60,23 @@ class GpsClock:
     def rebooted(self) -> None:
         """The board clock restarted: the mapping is void until the next SYSTEM_TIME."""
         self.offset_us = None
+        self.sync_offset_us = None
         self.last_boot_ms = -1
 
+    @property
+    def source(self) -> str | None:
+        """Where the mapping comes from: ``gps``, ``timesync`` or None (no mapping yet)."""
+        if self.offset_us is not None:
+            return "gps"
+        return "timesync" if self.sync_offset_us is not None else None
+
     def group_us(self, boot_us: int) -> int | None:
-        """A board stamp [µs] on the group clock [µs since the epoch], or None before SYSTEM_TIME."""
-        if self.offset_us is None:
+        """A board stamp [µs] on the group clock [µs since the epoch], or None
+        before SYSTEM_TIME (or, without GPS time, before TIMESYNC)."""
+        offset = self.offset_us if self.offset_us is not None else self.sync_offset_us
+        if offset is None:
             return None
-        return int(boot_us) + self.offset_us - self.epoch_us
+        return int(boot_us) + offset - self.epoch_us
 
 
 class TimeSync:
@@ -97,9 +116,22 @@ class TimeSync:
         self.samples.append((rtt, tc1 - (ts1 + t3) // 2))
         return True
 
+    def clear(self) -> None:
+        """Forget every sample (our clock restarted)."""
+        self.samples.clear()
+        self.pending.clear()
+
     @property
     def offset_ns(self) -> int | None:
-        return min(self.samples)[1] if self.samples else None
+        """The median offset of the samples with the shortest round trip
+        (where the round trip is counted in whole telemetry periods, several
+        samples share the shortest; one of them may have met a peer a period
+        behind)."""
+        if not self.samples:
+            return None
+        rtt = min(self.samples)[0]
+        best = sorted(o for r, o in self.samples if r == rtt)
+        return best[len(best) // 2]
 
     @property
     def rtt_ns(self) -> float:

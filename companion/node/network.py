@@ -232,6 +232,8 @@ class FormationNetwork:
                     and m.target_component in (0, COMPANION_COMPID)
                 ):
                     out.append((m, addr))  # a readiness probe may be broadcast
+            elif kind == "TIMESYNC" and m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
+                out.append((m, addr))  # the group clock without GPS time (groupclock.TimeSync)
             elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
                 self.ground_station(addr, now)
             elif kind == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:

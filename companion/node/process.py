@@ -183,6 +183,7 @@ class Companion:
         self._next_heartbeat = 0.0
         self._reports = ReportClock(o.status_hz)
         self._timed = list(o.timed_roles)
+        self._next_sync = 0.0
 
     # ------------------------------------------------------------ loop
 
@@ -397,8 +398,36 @@ class Companion:
                     new_state |= self.vehicle.drain(now)
             else:
                 for m, addr in self.net.drain(now):
-                    self._command_long(m, addr)
+                    if m.get_type() == "TIMESYNC":
+                        self._timesync(m, addr)
+                    else:
+                        self._command_long(m, addr)
         return new_state
+
+    def _timesync(self, m, addr: tuple[str, int]) -> None:
+        """A peer companion's TIMESYNC: a request (tc1 = 0) is answered with
+        our GPS time if our vehicle has it; an answer to us goes to the
+        vehicle's clock."""
+        if m.tc1 == 0:
+            now_ns = self.vehicle.gps_now_ns()
+            if now_ns is not None:
+                self.net.send(mav.MAVLink_timesync_message(now_ns, m.ts1), addr)
+                self.sup.counters["timesync_answered"] += 1
+        elif not self.vehicle.sync_reply(m.tc1, m.ts1):
+            # Every companion with GPS time answers a broadcast request: the
+            # first answer is taken, the others (and answers to others) not.
+            self.sup.counters["timesync_unasked"] += 1
+
+    def _sync_clock(self, now: float) -> None:
+        """Without GPS time on our vehicle: ask the group for theirs, ten
+        times a second until the first answer, then once a second (the
+        board's drift, tens of ppm, moves the offset by tens of µs a second)."""
+        v = self.vehicle
+        if not v.needs_sync() or now < self._next_sync:
+            return
+        self._next_sync = now + (1.0 if v.sync.samples else 0.1)
+        self.net.broadcast(self.codec.encode(mav.MAVLink_timesync_message(0, v.sync.request())))
+        self.sup.counters["timesync_requests"] += 1
 
     def _command_long(self, m, addr: tuple[str, int]) -> None:
         src, comp = m.get_srcSystem(), m.get_srcComponent()
@@ -431,6 +460,7 @@ class Companion:
     def _housekeeping(self, now: float) -> None:
         sup, v, net = self.sup, self.vehicle, self.net
         self._heartbeat(now)
+        self._sync_clock(now)
         if v.x is not None and not self._ending(self._duration_s):
             sup.vehicle_link(v.alive(now, self.o.vehicle_timeout_s))
         if sup.role is not None or sup.pending_role is not None:
@@ -525,7 +555,20 @@ class Companion:
             "loop": self.loop.summary(self.period),
             "counters": dict(counters),
             "codec": dict(self.codec.counters),
+            "clock": self._clock_summary(),
         }
+
+    def _clock_summary(self) -> dict | None:
+        """Where the group clock came from and, by TIMESYNC, its offset and round trip."""
+        v = self.vehicle
+        if not v.gps_clock:
+            return None
+        c = v.clock
+        out = {"source": c.source, "offset_us": c.offset_us if c.offset_us is not None else c.sync_offset_us}
+        if v.sync.samples:
+            out["timesync_rtt_us"] = v.sync.rtt_ns / 1000
+            out["timesync_samples"] = len(v.sync.samples)
+        return out
 
     def write_summary(self, path: str) -> None:
         with open(path, "w") as f:

@@ -45,7 +45,7 @@ from companion.mav.codec import Codec, StreamDecoder, mav
 from companion.mav.link import Link
 from companion.mav.protocol import odometry_to_state
 from companion.node.estimator import StateFilter
-from companion.node.groupclock import REBOOT_BACK_MS, GpsClock
+from companion.node.groupclock import REBOOT_BACK_MS, GpsClock, TimeSync
 
 MAX_DATAGRAMS_PER_PUMP = 256
 MAX_EXTRAPOLATION_S = 0.5  # a position older than this at the control instant is no position
@@ -100,6 +100,11 @@ class VehicleLink:
         if self.group_frame and self.group is None:
             raise ValueError("a group frame needs the group's home")
         self.clock = GpsClock(round(epoch_unix_s * 1e6))
+        # Without GPS time: the offset from the companions that have it
+        # (TIMESYNC, on our board's clock: its latest telemetry stamp).
+        self.board_ms = -1  # the newest board stamp of this boot
+        self._first_board_ms = -1
+        self.sync = TimeSync(lambda: max(self.board_ms, 0) * 1_000_000)
         self.filter = StateFilter(frame.position_gain, frame.velocity_gain) if frame.filtered else None
         self.origin: GeoPoint | None = None  # the vehicle's EKF origin (GPS_GLOBAL_ORIGIN)
         self._to_group: tuple[np.ndarray, np.ndarray] | None = None  # EKF NED -> group NED (rotation, shift)
@@ -143,6 +148,7 @@ class VehicleLink:
                 if self.clock.system_time(m.time_unix_usec, m.time_boot_ms) and self.gps_clock:
                     self._rebooted()
                     self.clock.system_time(m.time_unix_usec, m.time_boot_ms)
+                self._note_stamp(m.time_boot_ms)
             elif kind == "GPS_GLOBAL_ORIGIN":
                 self._set_origin(GeoPoint(m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3))
             elif kind == "GLOBAL_POSITION_INT":
@@ -199,11 +205,42 @@ class VehicleLink:
         """A stamp far behind the last state's: the autopilot rebooted."""
         if self.last_ms >= 0 and ms + REBOOT_BACK_MS < self.last_ms:
             self._rebooted()
+        if ms > self.board_ms:
+            self.board_ms = ms
+            if self._first_board_ms < 0:
+                self._first_board_ms = ms
+
+    # ------------------------------------------------------------ the group clock without GPS time
+
+    def needs_sync(self) -> bool:
+        """No GPS time from this vehicle: its SYSTEM_TIME says none, or none
+        has come in 2 s of telemetry. The group clock then comes by TIMESYNC."""
+        if not self.gps_clock or self.clock.offset_us is not None or self.board_ms < 0:
+            return False
+        return self.clock.no_gps_time or self.board_ms - self._first_board_ms > 2000
+
+    def sync_reply(self, tc1: int, ts1: int) -> bool:
+        """A companion's TIMESYNC answer (tc1: its GPS time, ns) to our request ts1."""
+        if not self.sync.reply(tc1, ts1):
+            return False
+        self.clock.sync_offset_us = self.sync.offset_ns // 1000
+        self.counters["timesync_samples"] += 1
+        return True
+
+    def gps_now_ns(self) -> int | None:
+        """GPS Unix time [ns] of our newest telemetry stamp, if this vehicle
+        has GPS time (what a TIMESYNC request from a companion without it
+        is answered with), else None."""
+        if not self.gps_clock or self.clock.offset_us is None or self.board_ms < 0:
+            return None
+        return (self.board_ms * 1000 + self.clock.offset_us) * 1000
 
     def _rebooted(self) -> None:
         self.reboots += 1
         self.counters["vehicle_reboots"] += 1
         self.last_ms = -1
+        self.board_ms = self._first_board_ms = -1
+        self.sync.clear()
         self._att = self._pos = self._glob = None
         self._waiting_ms = -1
         self._last_command = None

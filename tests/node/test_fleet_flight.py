@@ -96,3 +96,30 @@ def test_real_fleet_clocks_origins_reboot_and_glitch(tmp_path):
     late = [a for t, a in ages if t > GLITCH_S + 1.0]
     assert late and max(late) <= 10.5  # the leader is back, on the group clock
     assert np.max(np.abs(e_real[after, 0])) < np.max(np.abs(e_real[~before, 0]))  # recovering
+
+
+def test_a_leader_without_gps_time_joins_the_group_clock_by_timesync(tmp_path):
+    """The leader's autopilot has no GPS time (SYSTEM_TIME's Unix time 0):
+    its companion asks the follower's companion, which has it, by TIMESYNC.
+    Reference: the SITL's own clock of that board (booted 35.2004 s before
+    t = 0, no drift), so Unix minus board time is the epoch minus 35.2004 s."""
+    import json
+
+    from companion.config.fleet import FleetSpec
+
+    fleet = {**REAL, "faults": [], "vehicles": {**REAL["vehicles"], 1: {**REAL["vehicles"][1], "gps_time": False}}}
+    _, e, ages = _fly(tmp_path, "nogps", fleet, 3.0)
+    leader = json.loads((tmp_path / "nogps" / "companion1.json").read_text())
+    follower = json.loads((tmp_path / "nogps" / "companion2.json").read_text())
+    assert leader["clock"]["source"] == "timesync" and follower["clock"]["source"] == "gps"
+    truth_us = round(FleetSpec().epoch_unix_s * 1e6) - 35_200_400
+    # Within one telemetry period (10 ms): the companion knows its board's
+    # time only from its telemetry's stamps. In lockstep the exchange meets
+    # both boards at the same step: measured 0.3 ms.
+    assert abs(leader["clock"]["offset_us"] - truth_us) < 10_000
+    assert leader["counters"]["timesync_samples"] >= 1 and follower["counters"]["timesync_answered"] >= 1
+    # The follower computes the leader's age on the group clock: a step at
+    # most, not the minutes between the boards; and the formation converges.
+    assert ages and max(a for t, a in ages if t > 0.5) <= 10.5
+    assert follower["counters"].get("holds", 0) == 0
+    assert abs(e[-1, 0]) < abs(e[0, 0])

@@ -127,3 +127,35 @@ def test_state_filter_gates_a_jump_then_accepts_it():
     for k in range(11, 70):
         x = f.update(k * 0.01, z)
     assert x[0] == pytest.approx(10.0)  # persisted past 0.5 s: taken
+
+
+def test_gps_clock_falls_back_to_timesync_without_gps_time():
+    """SYSTEM_TIME with Unix time 0 (MAVLink's "unknown") gives no mapping;
+    a TIMESYNC offset does, until SYSTEM_TIME brings GPS time, which wins."""
+    clock = GpsClock(EPOCH_US)
+    clock.system_time(0, 300_000)
+    assert clock.no_gps_time and clock.group_us(300_000_000) is None and clock.source is None
+    clock.sync_offset_us = EPOCH_US - 290_000_000  # board 290 s ahead of the group's time
+    assert clock.group_us(300_000_000) == 10_000_000 and clock.source == "timesync"
+    clock.system_time(EPOCH_US + 10_500_000, 300_000)  # GPS time now: 0.5 s from the TIMESYNC estimate
+    assert clock.group_us(300_000_000) == 10_500_000 and clock.source == "gps" and not clock.no_gps_time
+    clock.rebooted()
+    assert clock.group_us(1_000) is None and clock.sync_offset_us is None
+
+
+def test_timesync_keeps_the_median_of_the_shortest_round_trips():
+    """Round trips counted in whole telemetry periods: several samples share
+    the shortest, one of which met a peer a period behind (10 ms low); the
+    median of those is the offset, not their minimum. Reference: the
+    offsets given."""
+    now = [0]
+    sync = TimeSync(lambda: now[0])
+    for offset_ns, rtt_ns in ((5_000_000, 0), (-5_000_000, 0), (5_000_000, 0), (9_000_000, 10_000_000)):
+        ts1 = sync.request()
+        now[0] += rtt_ns
+        assert sync.reply(ts1 + rtt_ns // 2 + offset_ns, ts1)
+        now[0] += 1_000_000_000
+    assert sync.offset_ns == 5_000_000 and sync.rtt_ns == 0
+    assert not sync.reply(123, 456)  # an answer to nothing asked
+    sync.clear()
+    assert sync.offset_ns is None

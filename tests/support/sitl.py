@@ -5,14 +5,18 @@ from __future__ import annotations
 import contextlib
 import random
 
+from companion.config.fleet import IDEAL
 from companion.config.scenario import TurbulenceSpec, VehicleSpec, load_scenario
 from companion.mav.link import AddressError
 from sim_backend.simulator import SimOptions, Simulator, SimulatorThread
 
 
 def quiet_scenario(n: int = 1, **changes):
-    """The paper's scenario reduced to n still-air helicopters at rest, 10 m up."""
+    """The paper's scenario reduced to n still-air helicopters at rest, 10 m
+    up, in an ideal fleet (one clock, one origin, perfect sensors: the
+    vehicle's clock is the simulation's) unless ``fleet`` says otherwise."""
     base = load_scenario()
+    changes.setdefault("fleet", IDEAL)
     vehicles = tuple(VehicleSpec(i + 1, 5.0 * i, 0.0, -10.0, 0.0) for i in range(n))
     return base.with_changes(
         vehicles=vehicles,
