@@ -60,6 +60,7 @@ class SimOptions:
     # ... while any vehicle not yet OFFBOARD has a live companion; with none
     # heard, give up after this long (wall) and fly without them.
     start_timeout_s: float = 120.0
+    ready_timeout_s: float = 20.0  # the start gate's wait for a ready companion that does not take control
     failsafe_timeout_s: float = 0.3
     seed: int | None = None  # overrides the scenario's
     state_log: str | None = None
@@ -116,6 +117,7 @@ class Simulator:
             raise
         self._stop = threading.Event()
         self._gate_open = not (opts.start_gate and opts.clock == "lockstep")
+        self._ready_wall: float | None = None  # the start gate: since when no companion is loading
         self.wall_start = time.monotonic()
         self.wall_flying = 0.0  # wall seconds spent after the start gate opened
         self._pace_origin: float | None = None  # paced lockstep (speedup): wall time of step 0
@@ -199,8 +201,21 @@ class Simulator:
             waiting = [v for v in waiting if v.awaiting(t_us)]
         if not self._gate_open:
             now = time.monotonic()
-            alive = any(v.mode != OFFBOARD and now - v.companion_heard < COMPANION_LIVENESS_S for v in self.vehicles)
-            timed_out = now - self.wall_start > self.options.start_timeout_s and not alive
+            pending = [v for v in self.vehicles if v.mode != OFFBOARD]
+            heard = [v for v in pending if now - v.companion_heard < COMPANION_LIVENESS_S]
+            # A companion still loading its kernels is waited for however
+            # long that takes, and so is one not heard yet (a follower may
+            # start before its leader's process exists). Once every one has
+            # been heard and none is loading, a companion that is ready but
+            # does not take control (its leader's companion died before the
+            # start) is waited for ready_timeout_s: its vehicle then starts
+            # in its hover-hold, as one whose companion is silent does after
+            # start_timeout_s.
+            all_heard = all(v.companion_heard > -math.inf for v in pending)
+            if not all_heard or any(v.companion_booting for v in heard) or self._ready_wall is None:
+                self._ready_wall = now
+            stuck = bool(heard) and now - self._ready_wall > self.options.ready_timeout_s
+            timed_out = (now - self.wall_start > self.options.start_timeout_s and not heard) or stuck
             if all(v.mode == OFFBOARD for v in self.vehicles) or timed_out:
                 self._gate_open = True
                 self._gate_wall = time.monotonic()

@@ -188,6 +188,7 @@ class SimVehicle:
         self.counters: Counter[str] = Counter()
         self.command_stamp_us = -1
         self.companion_heard = -math.inf  # wall time of the last frame from this vehicle's companion
+        self.companion_booting = False  # its last HEARTBEAT said MAV_STATE_BOOT: still loading its kernels
 
     # ------------------------------------------------------------ the world's view
 
@@ -271,6 +272,8 @@ class SimVehicle:
                 # kernels or waiting for its leaders sends heartbeats, and the
                 # lockstep waits for it as long as it does.
                 self.companion_heard = time.monotonic()
+                if msg.get_type() == "HEARTBEAT":
+                    self.companion_booting = msg.system_status == mav.MAV_STATE_BOOT
             if addr not in self._out_addrs:
                 if addr not in self.peers and len(self.peers) >= MAX_PEERS:
                     oldest = min(self.peers, key=self.peers.__getitem__)

@@ -483,8 +483,10 @@ class Companion:
                     (mav.MAV_SEVERITY_WARNING, f"{profile.name} takes no actuator controls: use --output attitude")
                 )
             if self.o.output == "attitude" and v.hover_thrust is None and now >= self._next_param_read:
-                self._next_param_read = now + HOVER_THRUST_RETRY_S
-                v.request_hover_thrust()
+                # Asked once the firmware is known (its HEARTBEAT), again a
+                # second later if no answer came.
+                if v.request_hover_thrust():
+                    self._next_param_read = now + HOVER_THRUST_RETRY_S
         self._report(now)
         self._texts()
 

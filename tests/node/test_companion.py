@@ -18,13 +18,13 @@ from companion.mav.protocol import COMPANION_COMPID, ROLE_COMMAND, Role, role_to
 BEHIND = ["--scheme", "l-alpha", "--leader", "1", "--params", "4,180,0,0"]
 
 
-def _two(tmp_path, seed=1, turbulence=0.0):
+def _two(tmp_path, seed=1, turbulence=0.0, **extra):
     vehicles = [
         {"sysid": 1, "north_m": 0.0, "east_m": 0.0, "down_m": -10.0},
         {"sysid": 2, "north_m": -3.0, "east_m": 0.8, "down_m": -10.4, "yaw_deg": 20.0},
     ]
     wind = {"turbulence": {"std_n": turbulence, "time_constant_s": 2.0}} if turbulence else {}
-    return write_scenario(tmp_path / "two.yaml", vehicles, seed=seed, wind=wind)
+    return write_scenario(tmp_path / "two.yaml", vehicles, seed=seed, wind=wind, **extra)
 
 
 def _error_at_end(log_path, desired):
@@ -131,10 +131,16 @@ def test_role_change_taken_and_invalid_role_refused(flight, tmp_path):
     assert ack.get_srcComponent() == COMPANION_COMPID
 
 
-def test_two_lockstep_runs_same_seed_identical(flight, tmp_path):
+@pytest.mark.parametrize("fleet", ["ideal", "rtk"])
+def test_two_lockstep_runs_same_seed_identical(flight, tmp_path, fleet):
+    """Two lockstep flights of one seed write the same state log, byte for
+    byte: in an ideal fleet, and in a real one (boards minutes apart, EKF
+    origins apart, RTK-class navigation noise, link delay: all drawn from
+    the seed, on simulated time)."""
     logs = []
     for k in range(2):
-        f = Flight(_two(tmp_path, seed=7, turbulence=0.2), tmp_path)
+        extra = {} if fleet == "ideal" else {"fleet": {"nav": "rtk"}}
+        f = Flight(_two(tmp_path, seed=7, turbulence=0.2, **extra), tmp_path)
         try:
             f.start_sitl(state_log=tmp_path / f"run{k}.bin", duration=6.0)
             f.start_companion(1, [1, 2], "--role", "leader")

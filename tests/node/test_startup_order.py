@@ -10,6 +10,7 @@ never on which process was ready first.
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 from support.flight import Flight, write_scenario
@@ -92,3 +93,54 @@ def test_start_up_order_changes_no_bit(tmp_path):
     assert len(first) > 400 * 33 * 8  # the whole flight (4 s at 100 Hz), not an early end
     for order, data in logs.items():
         assert data == first, f"{order}: the state log differs from 'role first'"
+
+
+def test_a_leader_companion_gone_before_the_start_does_not_hold_the_gate(tmp_path):
+    """The leader's companion is heard by its vehicle (a real socket sending
+    its HEARTBEATs, as a process that then dies would) and falls silent
+    before it shares a state: its follower is ready, has its role and never
+    takes control. The start gate opens once no companion is loading for its
+    ready timeout (20 s), instead of holding t = 0 for ever, and the flight
+    flies its 2 s with both vehicles in their own hover-hold."""
+    import json
+    import socket
+
+    from companion.config.statelog import read_state_log
+    from companion.mav.codec import Codec
+    from companion.mav.protocol import COMPANION_COMPID
+
+    log = tmp_path / "states.bin"
+    f = Flight(_scenario(tmp_path), tmp_path)
+    ghost = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        f.start_sitl(state_log=log, duration=2.0)
+        codec = Codec(1, COMPANION_COMPID)
+        hb = codec.encode(
+            mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_STANDBY, 3
+            )
+        )
+        ghost.settimeout(0.1)
+        deadline = time.monotonic() + 120
+        while True:  # until the vehicle answers (it heard its companion), then gone
+            assert time.monotonic() < deadline, f.log("sitl")
+            ghost.sendto(hb, ("127.0.0.1", f.vehicle_base + 1))
+            try:
+                ghost.recvfrom(65535)
+                break
+            except TimeoutError:
+                continue
+        f.start_companion(2, [1, 2])
+        _assign(f, 2, BEHIND)
+        assert f.wait("sitl", timeout=300) == 0, f.log("sitl")
+    finally:
+        ghost.close()
+        f.close()
+    sitl = json.loads((tmp_path / "sitl.json").read_text())
+    assert sitl["counters"]["start_gate_timeouts"] == 1, sitl["counters"]
+    _, rec = read_state_log(log)
+    assert len(rec) == 200  # the whole 2 s flown
+    companion = json.loads((tmp_path / "companion2.json").read_text())
+    assert companion["state"] in ("waiting", "hold: leader lost"), companion["state"]
+    # Both in their autopilots' hover-hold: still 10 m up (within 0.3 m).
+    assert abs(rec[-1, 3] + 10.0) < 0.3 and abs(rec[-1, 19] + 10.4) < 0.3

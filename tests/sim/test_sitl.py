@@ -16,6 +16,7 @@ import pytest
 from support.mavclient import OFFBOARD_ARGS, MavClient
 from support.sitl import quiet_scenario, running
 
+from companion.config.fleet import IDEAL
 from companion.config.scenario import VehicleSpec, load_scenario
 from companion.config.statelog import read_state_log
 from companion.mav.autopilots import PX4
@@ -78,9 +79,14 @@ def test_roll_moment_step_gives_m_over_ixx(params):
 
 
 def test_same_seed_same_trajectory_bit_for_bit(tmp_path, params):
-    """Lockstep, turbulence and 20% uncertainty on: two runs, one log."""
+    """Lockstep, turbulence and 20% uncertainty on: two runs, one log. In an
+    ideal fleet: these clients answer the take-over's state twice (the hover
+    input, then their feedback on the reported height), and with an EKF
+    origin off home's altitude the two differ, so which one the first step
+    meets would be the clients' race. A real fleet's noise is the same for a
+    seed with real companions (tests/node/test_companion.py, the rtk case)."""
     scenario = load_scenario().with_changes(
-        vehicles=(VehicleSpec(1, 0, 0, -10), VehicleSpec(2, 5, 0, -10)), duration_s=2.0
+        vehicles=(VehicleSpec(1, 0, 0, -10), VehicleSpec(2, 5, 0, -10)), duration_s=2.0, fleet=IDEAL
     )
     logs = []
     for k in range(2):
