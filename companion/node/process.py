@@ -482,11 +482,11 @@ class Companion:
                 self.sup.texts.append(
                     (mav.MAV_SEVERITY_WARNING, f"{profile.name} takes no actuator controls: use --output attitude")
                 )
-            if self.o.output == "attitude" and v.hover_thrust is None and now >= self._next_param_read:
-                # Asked once the firmware is known (its HEARTBEAT), again a
-                # second later if no answer came.
-                if v.request_hover_thrust():
-                    self._next_param_read = now + HOVER_THRUST_RETRY_S
+            # The hover thrust is asked for once the firmware is known (its
+            # HEARTBEAT), again a second later if no answer came.
+            wanted = self.o.output == "attitude" and v.hover_thrust is None and now >= self._next_param_read
+            if wanted and v.request_hover_thrust():
+                self._next_param_read = now + HOVER_THRUST_RETRY_S
         self._report(now)
         self._texts()
 
