@@ -60,7 +60,7 @@ class SimOptions:
     # ... while any vehicle not yet OFFBOARD has a live companion; with none
     # heard, give up after this long (wall) and fly without them.
     start_timeout_s: float = 120.0
-    ready_timeout_s: float = 20.0  # the start gate's wait for a ready companion that does not take control
+    ready_timeout_s: float = 20.0  # the start gate's wait for the others once a companion died before the start
     failsafe_timeout_s: float = 0.3
     seed: int | None = None  # overrides the scenario's
     state_log: str | None = None
@@ -203,16 +203,17 @@ class Simulator:
             now = time.monotonic()
             pending = [v for v in self.vehicles if v.mode != OFFBOARD]
             heard = [v for v in pending if now - v.companion_heard < COMPANION_LIVENESS_S]
-            # A companion still loading its kernels is waited for however
-            # long that takes, and so is one not heard yet (a follower may
-            # start before its leader's process exists). Once every one has
-            # been heard and none is loading, a companion that is ready but
-            # does not take control (its leader's companion died before the
-            # start) is waited for ready_timeout_s: its vehicle then starts
-            # in its hover-hold, as one whose companion is silent does after
-            # start_timeout_s.
-            all_heard = all(v.companion_heard > -math.inf for v in pending)
-            if not all_heard or any(v.companion_booting for v in heard) or self._ready_wall is None:
+            # A companion that is heard is waited for however long it takes
+            # to load its kernels or to be given control (a user's ground
+            # station may switch the modes), and so is one not heard yet (a
+            # follower may start before its leader's process exists). But
+            # when a companion was heard and fell silent before the start
+            # (its process died), the companions that wait for its state
+            # would hold t = 0 for ever: once none is loading, the others
+            # are waited for ready_timeout_s more, and the vehicles not in
+            # OFFBOARD then start in their hover-hold.
+            gone = any(-math.inf < v.companion_heard <= now - COMPANION_LIVENESS_S for v in pending)
+            if not gone or any(v.companion_booting for v in heard) or self._ready_wall is None:
                 self._ready_wall = now
             stuck = bool(heard) and now - self._ready_wall > self.options.ready_timeout_s
             timed_out = (now - self.wall_start > self.options.start_timeout_s and not heard) or stuck

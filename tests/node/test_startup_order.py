@@ -99,9 +99,11 @@ def test_a_leader_companion_gone_before_the_start_does_not_hold_the_gate(tmp_pat
     """The leader's companion is heard by its vehicle (a real socket sending
     its HEARTBEATs, as a process that then dies would) and falls silent
     before it shares a state: its follower is ready, has its role and never
-    takes control. The start gate opens once no companion is loading for its
-    ready timeout (20 s), instead of holding t = 0 for ever, and the flight
-    flies its 2 s with both vehicles in their own hover-hold."""
+    takes control. The start gate opens 20 s after the leader's companion
+    fell silent, instead of holding t = 0 for ever, and the flight flies its
+    2 s with both vehicles in their own hover-hold. (While every companion
+    that was heard is still heard, the gate waits for them: a user's ground
+    station may give control late, tests/system/test_across_hosts.py.)"""
     import json
     import socket
 

@@ -301,6 +301,8 @@ def test_flight_across_namespaces(lan, procs, tmp_path):
                 f"udpin:{BOARD[s]}:{COMPANION_PORT[s]}",
                 *[arg for a in network for arg in ("--network", a)],
                 "--lockstep",
+                "--arm",  # as heliform-gcs fly has them in SITL: arm, and take control
+                "--take-control",
                 "--summary",
                 str(tmp_path / f"companion{s}.json"),
                 *_role_args(s),
