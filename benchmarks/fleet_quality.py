@@ -39,6 +39,7 @@ from companion.config.loader import CONFIG_DIR
 from companion.config.scenario import load_scenario
 from companion.config.statelog import read_state_log
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output, scheme_id
+from groundstation.flight import EXIT_BREACH
 from groundstation.formation import formation_of
 
 PAPER = CONFIG_DIR / "paper_triangle6.yaml"
@@ -157,7 +158,9 @@ def fly_case(
         cmd.append("--ideal")  # the same as its fleet: ideal, as a user would ask for it
     t0 = time.monotonic()
     proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
+    # A separation breach (EXIT_BREACH) is a flight flown to its end, and
+    # its figures are the point (standalone GNSS breaches the 4 m formation).
+    if proc.returncode not in (0, EXIT_BREACH):
         raise SystemExit(f"fleet_quality: case {name}: heliform-gcs fly failed:\n{proc.stdout}\n{proc.stderr}")
     out = truth_errors(run, scenario)
     out["wall_s"] = time.monotonic() - t0
