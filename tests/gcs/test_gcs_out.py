@@ -5,8 +5,6 @@ listening where the flight sends watches both helicopters live."""
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -15,13 +13,13 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 from support.flight import free_block
+from support.mavproxy import MAVPROXY, start_mavproxy
 
 from companion.mav.link import AddressError
 from groundstation.flight import GCS_OUT_DEFAULT, GroundLink, parse_gcs_out
 
 ROOT = Path(__file__).resolve().parents[2]
 GCS = [sys.executable, "-m", "groundstation.cli"]
-MAVPROXY = shutil.which("mavproxy.py") or shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
 
 
 def _free_udp_port() -> int:
@@ -69,21 +67,7 @@ def test_mavproxy_on_the_gcs_port_watches_a_paced_flight(tmp_path):
     both vehicles and logs their positions and the companions' formation error."""
     port = _free_udp_port()
     mav_log = tmp_path / "mavproxy.tlog"
-    proxy = subprocess.Popen(
-        [
-            MAVPROXY,
-            f"--master=udpin:127.0.0.1:{port}",
-            "--daemon",
-            "--non-interactive",
-            f"--state-basedir={tmp_path}",
-            f"--logfile={mav_log}",
-        ],
-        cwd=tmp_path,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        env={**os.environ, "HOME": str(tmp_path)},
-    )
+    proxy = start_mavproxy(port, tmp_path, mav_log)
     out = tmp_path / "flight"
     duration, speedup = 3.0, 2.0
     try:

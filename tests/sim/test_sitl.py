@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import random
-import shutil
 import socket
 import subprocess
 import sys
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support.mavclient import OFFBOARD_ARGS, MavClient
+from support.mavproxy import MAVPROXY, start_mavproxy
 from support.sitl import quiet_scenario, running
 
 from companion.config.fleet import IDEAL
@@ -244,9 +244,6 @@ def test_cli_rejects_a_bad_address_in_one_line():
     assert out.stderr.strip() == "heliform-sitl: 'udpout:127.0.0.1:99999': port 99999 is outside 1..65535"
 
 
-MAVPROXY = shutil.which("mavproxy.py") or shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
-
-
 @pytest.mark.skipif(MAVPROXY is None, reason="MAVProxy comes with the test extra")
 def test_mavproxy_sees_the_paper_six(tmp_path):
     """heliform-sitl with no scenario starts six
@@ -271,21 +268,7 @@ def test_mavproxy_sees_the_paper_six(tmp_path):
         text=True,
     )
     try:
-        proc = subprocess.Popen(
-            [
-                MAVPROXY,
-                f"--master=udpin:127.0.0.1:{port}",
-                "--daemon",
-                "--non-interactive",
-                f"--state-basedir={tmp_path}",
-                f"--logfile={tmp_path / 'mav.tlog'}",
-            ],
-            cwd=tmp_path,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env={**os.environ, "HOME": str(tmp_path)},
-        )
+        proc = start_mavproxy(port, tmp_path)
         seen = set()
         end = time.monotonic() + 25
         lines = []

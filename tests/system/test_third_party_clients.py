@@ -5,15 +5,13 @@ from __future__ import annotations
 import asyncio
 import os
 import random
-import shutil
-import subprocess
-import sys
 import time
 import warnings
 from pathlib import Path
 
 import pytest
 from support.mavclient import MavClient
+from support.mavproxy import MAVPROXY, start_mavproxy
 from support.sitl import quiet_scenario, running
 
 from companion.config.scenario import VehicleSpec
@@ -21,28 +19,12 @@ from companion.mav.autopilots import PROFILES
 from companion.mav.codec import mav
 from companion.mav.link import parse_address
 
-MAVPROXY = shutil.which("mavproxy.py") or shutil.which("mavproxy.py", path=str(Path(sys.executable).parent))
-
 
 class MavProxy:
     """mavproxy.py on udpin:127.0.0.1:PORT, its console lines collected."""
 
     def __init__(self, port: int, tmp: Path) -> None:
-        self.proc = subprocess.Popen(
-            [
-                MAVPROXY,
-                f"--master=udpin:127.0.0.1:{port}",
-                "--daemon",
-                "--non-interactive",
-                f"--state-basedir={tmp}",
-                f"--logfile={tmp / 'mav.tlog'}",
-            ],
-            cwd=tmp,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env={**os.environ, "HOME": str(tmp)},
-        )
+        self.proc = start_mavproxy(port, tmp)
         os.set_blocking(self.proc.stdout.fileno(), False)
         self.lines: list[str] = []
 
