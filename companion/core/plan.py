@@ -170,7 +170,7 @@ def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_
         return new
     n1 = 2 * N_POINTS + 1
     tau = np.arange(n1) * (new.duration_s / (n1 - 1))
-    old, _, _ = prev.sample(new.t_s - prev.t_s + tau)
+    old, _, _ = prev.sample(dt + tau)
     # Yaw is continuous within a plan, not between two: the same branch as new's.
     old[:, 3] += 2.0 * math.pi * round((new.points[0, 3] - old[0, 3]) / (2.0 * math.pi))
     w = 1.0 - math.exp(-dt / time_constant_s)

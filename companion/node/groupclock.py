@@ -64,6 +64,11 @@ class GpsClock:
         self.last_boot_ms = -1
 
     @property
+    def offset(self) -> int | None:
+        """Unix µs minus board µs as used: SYSTEM_TIME's, else TIMESYNC's."""
+        return self.offset_us if self.offset_us is not None else self.sync_offset_us
+
+    @property
     def source(self) -> str | None:
         """Where the mapping comes from: ``gps``, ``timesync`` or None (no mapping yet)."""
         if self.offset_us is not None:
@@ -73,7 +78,7 @@ class GpsClock:
     def group_us(self, boot_us: int) -> int | None:
         """A board stamp [µs] on the group clock [µs since the epoch], or None
         before SYSTEM_TIME (or, without GPS time, before TIMESYNC)."""
-        offset = self.offset_us if self.offset_us is not None else self.sync_offset_us
+        offset = self.offset
         if offset is None:
             return None
         return int(boot_us) + offset - self.epoch_us

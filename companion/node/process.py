@@ -566,7 +566,7 @@ class Companion:
         if not v.gps_clock:
             return None
         c = v.clock
-        out = {"source": c.source, "offset_us": c.offset_us if c.offset_us is not None else c.sync_offset_us}
+        out = {"source": c.source, "offset_us": c.offset}
         if v.sync.samples:
             out["timesync_rtt_us"] = v.sync.rtt_ns / 1000
             out["timesync_samples"] = len(v.sync.samples)
