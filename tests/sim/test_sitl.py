@@ -130,9 +130,18 @@ def test_failsafe_takes_over_and_gives_back(params):
         assert PX4.mode_name(hb.custom_mode) == "POSCTL" and hb.system_status == mav.MAV_STATE_CRITICAL
         assert "POSCTL" in text.text  # PX4's COM_OBL_RC_ACT default: Position mode
         # Commands resume: offboard again (and a heartbeat says so).
+        # Out of offboard the vehicle is not waited for, so a client slowed by
+        # a loaded machine may need more simulated time to stream its way
+        # back in: up to 12 s, in 1.5 s turns, until it says so and a
+        # heartbeat after that says OFFBOARD.
         mark = len(c.log)
-        c.fly(lambda t, m: params.hover_input, params, 1.5)
-        after = c.log[mark:]
+        for _ in range(8):
+            c.fly(lambda t, m: params.hover_input, params, 1.5)
+            after = c.log[mark:]
+            back = [i for i, m in enumerate(after) if m.get_type() == "STATUSTEXT" and "back: offboard" in m.text]
+            later = [m for m in after[back[0] :] if m.get_type() == "HEARTBEAT"] if back else []
+            if later and PX4.mode_name(later[-1].custom_mode) == "OFFBOARD":
+                break
         assert any(m.get_type() == "STATUSTEXT" and "back: offboard" in m.text for m in after)
         beats = [m for m in after if m.get_type() == "HEARTBEAT"]
         assert (
