@@ -134,18 +134,47 @@ class Plan:
         return val, rate, acc
 
 
+@njit
+def _fit_into(states, M, out):
+    """out (N_POINTS, 4) = M @ [north, east, down, unwrapped yaw] of the
+    rollout ``states`` (numpy.unwrap's rule: a step of more than pi between
+    neighbours is taken the short way round)."""
+    n1 = states.shape[0]
+    for r in range(out.shape[0]):
+        for c in range(4):
+            out[r, c] = 0.0
+    two_pi = 2.0 * math.pi
+    correction = 0.0
+    prev = states[0, I_YAW]
+    for i in range(n1):
+        yaw = states[i, I_YAW]
+        if i > 0:
+            d = yaw - prev
+            if abs(d) >= math.pi:
+                dm = (d + math.pi) % two_pi - math.pi
+                if dm == -math.pi and d > 0.0:
+                    dm = math.pi
+                correction += dm - d
+            prev = yaw
+        for r in range(out.shape[0]):
+            m = M[r, i]
+            out[r, 0] += m * states[i, 0]
+            out[r, 1] += m * states[i, 1]
+            out[r, 2] += m * states[i, 2]
+            out[r, 3] += m * (yaw + correction)
+
+
 def fit_plan(t_s: float, states: np.ndarray, dtau: float) -> Plan | None:
     """The least-squares Bézier of a rollout ``states`` (N+1, 12) at
     t_s + i dtau; None when the horizon is too short to be worth sharing."""
     states = np.asarray(states, dtype=float)
     n1 = states.shape[0]
     duration = (n1 - 1) * dtau
-    if not (duration >= MIN_DURATION_S and np.all(np.isfinite(states))):
+    if not (duration >= MIN_DURATION_S and np.isfinite(states).all()):
         return None
-    data = np.empty((n1, 4))
-    data[:, 0:3] = states[:, 0:3]
-    data[:, 3] = np.unwrap(states[:, I_YAW])
-    return Plan(float(t_s), float(duration), _fit_matrix(n1) @ data)
+    points = np.empty((N_POINTS, 4))
+    _fit_into(states, _fit_matrix(n1), points)
+    return Plan(float(t_s), float(duration), points)
 
 
 def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_gap_s: float) -> Plan | None:
@@ -168,13 +197,40 @@ def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_
     dt = new.t_s - prev.t_s
     if not 0.0 < dt <= max_gap_s:
         return new
-    n1 = 2 * N_POINTS + 1
-    tau = np.arange(n1) * (new.duration_s / (n1 - 1))
-    old, _, _ = prev.sample(dt + tau)
-    # Yaw is continuous within a plan, not between two: the same branch as new's.
-    old[:, 3] += 2.0 * math.pi * round((new.points[0, 3] - old[0, 3]) / (2.0 * math.pi))
     w = 1.0 - math.exp(-dt / time_constant_s)
-    return Plan(new.t_s, new.duration_s, w * new.points + (1.0 - w) * (_fit_matrix(n1) @ old))
+    points = np.empty((N_POINTS, 4))
+    _blend_into(prev.coeffs, prev.duration_s, dt, new.points, new.duration_s, _fit_matrix(BLEND_SAMPLES), w, points)
+    return Plan(new.t_s, new.duration_s, points)
+
+
+# blend_plan samples the older plan at this many points over the new span
+# before refitting it: twice the control points and one, an exact refit of a
+# degree-4 curve and a least-squares one of its straight continuation.
+BLEND_SAMPLES = 2 * N_POINTS + 1
+
+
+@njit
+def _blend_into(prev_c, prev_T, dt, new_points, new_T, M, w, out):
+    """The kernel of ``blend_plan``: the old curve (power basis ``prev_c``)
+    sampled at dt + tau over the new span, its yaw put on the new plan's
+    branch, refitted by ``M`` and averaged with weight ``w`` on the new."""
+    n1 = M.shape[1]
+    old = np.empty((n1, 4))
+    rate = np.empty(4)
+    acc = np.empty(4)
+    for i in range(n1):
+        _curve_at(prev_c, prev_T, dt + i * (new_T / (n1 - 1)), old[i], rate, acc)
+    two_pi = 2.0 * math.pi
+    # Yaw is continuous within a plan, not between two: the same branch as new's.
+    turns = round((new_points[0, 3] - old[0, 3]) / two_pi)
+    for r in range(out.shape[0]):
+        for c in range(4):
+            refit = 0.0
+            for i in range(n1):
+                refit += M[r, i] * old[i, c]
+            if c == 3:
+                refit += two_pi * turns
+            out[r, c] = w * new_points[r, c] + (1.0 - w) * refit
 
 
 @njit

@@ -18,7 +18,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.dynamics import hover_trim, rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
-from companion.core.plan import N_POINTS, Plan, plan_forecast
+from companion.core.plan import N_POINTS, Plan, blend_plan, fit_plan, plan_forecast
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -29,10 +29,11 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
     each scheme on a throwaway controller, and the kernels called directly
     around it (the formation outputs and errors, the leaders' forecast, the
     target's transition, the rotation the shared states use, the hover
-    trim, the rollout a leader shares). numba caches each kernel on its own, and a kernel compiled only
-    inlined into the update is still cold when called directly: left out, a
-    companion compiled it at its first step, seconds in which it did not
-    answer. Returns the seconds it took."""
+    trim, the rollout a leader shares, its fit and smoothing). numba caches
+    each kernel on its own, and a kernel compiled only inlined into the
+    update is still cold when called directly: left out, a companion
+    compiled it at its first step, seconds in which it did not answer.
+    Returns the seconds it took."""
     t0 = time.perf_counter()
     x = np.zeros(NX)
     x[2] = -10.0
@@ -48,7 +49,9 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
         leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
         nodes, rates = constant_velocity_forecast(leaders, ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(n_leaders))
         ctrl.update(0.0, x, nodes, period, leader_rates=rates)
-        ctrl.planned_states(x)
+        _, states = ctrl.planned_states(x)
+        # A horizon long enough to be shared (at t = 0 it has no length yet).
+        blend_plan(fit_plan(0.0, states, 0.05), fit_plan(period, states, 0.05), 0.01, 1.0)
         plan_forecast(Plan(0.0, 1.0, np.zeros((N_POINTS, 4))), x, 0.0, 0.0, ctrl.ocp.n_steps, ctrl.ocp.dtau)
         target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
         if scheme != TRACK:

@@ -155,6 +155,27 @@ def test_blend_starts_afresh_after_a_gap_or_when_off():
     assert blend_plan(_straight(10.02), off, 0.03, 0.1) is off  # an older "new": nothing to blend
 
 
+def test_fit_and_blend_kernels_match_their_numpy_formulation(rng):
+    # Reference: the same least squares written with numpy (np.unwrap, the
+    # pseudo-inverse of the Bernstein basis, Plan.sample for the old plan),
+    # on a noisy rollout whose yaw is wrapped to (-pi, pi] as a state
+    # filter gives it: only summation order differs, 1e-12.
+    taus = 0.05 * np.arange(21)
+    states = rng.normal(0.0, 1.0, (21, NX)).cumsum(axis=0)
+    states[:, 8] = np.angle(np.exp(1j * (3.0 + 2.0 * taus + rng.normal(0.0, 0.05, 21))))
+    basis_inv = np.linalg.pinv(bernstein(np.arange(21) / 20))
+    data = np.column_stack([states[:, 0:3], np.unwrap(states[:, 8])])
+    plan = fit_plan(2.0, states, 0.05)
+    np.testing.assert_allclose(plan.points, basis_inv @ data, rtol=1e-12, atol=1e-12)
+    prev = fit_plan(1.99, states[::-1], 0.05)
+    n1 = 2 * N_POINTS + 1
+    old, _, _ = prev.sample(0.01 + np.arange(n1) * (1.0 / (n1 - 1)))
+    old[:, 3] += 2.0 * math.pi * round((plan.points[0, 3] - old[0, 3]) / (2.0 * math.pi))
+    w = 1.0 - math.exp(-0.01 / 0.03)
+    expected = w * plan.points + (1.0 - w) * (np.linalg.pinv(bernstein(np.arange(n1) / (n1 - 1))) @ old)
+    np.testing.assert_allclose(blend_plan(prev, plan, 0.03, 0.1).points, expected, rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("scheme", [L_ALPHA, L_L])
 def test_slot_velocity_reference_keeps_f_the_gradient_of_j(params, rng, scheme):
     # Reference: central differences of J (as tests/core/test_ocp.py does for
