@@ -88,7 +88,8 @@ class ControlStep:
         self.role_t0 = 0.0  # the path's time origin for TRACK
         self.last_update_t: float | None = None
         self.last_stats = None
-        self.last_error = np.full(4, math.nan)
+        self._error: np.ndarray | None = np.full(4, math.nan)  # last_error, once computed
+        self._tracked: tuple | None = None  # what it is computed from (track_error)
         self.ages: tuple[float, ...] = ()
         self.u_trim = params.hover_input.copy()
         self.avoid_until: float | None = None  # the collision potential is on until then (a transition)
@@ -259,15 +260,27 @@ class ControlStep:
         return StepResult(u, stats)
 
     def track_error(self, t: float, x: np.ndarray, inputs: LeaderInputs) -> None:
-        """The formation error now (for the status report; NaN where the
+        """Keep what the formation error at ``t`` is computed from; it is
+        computed when read (``last_error``: the status report, 5 Hz), not
+        at every step."""
+        target = self.controller.target  # replaced, never changed, by a new role
+        self._tracked = (t, x.copy(), inputs.nodes[:, 0].copy(), self.role.scheme, target)
+        self._error = None
+
+    @property
+    def last_error(self) -> np.ndarray:
+        """The formation error of the last solved step (NaN where the
         plain-Python fallback raises on values numba carries as NaN)."""
-        e = np.full(4, math.nan)
-        try:
-            y, _ = formation_output(self.role.scheme, x, inputs.nodes[:, 0], self.params, self.config.yaw_relative)
-            error_into(self.role.scheme, y, self.controller.target.at(t), e)
-        except (ValueError, ArithmeticError):
-            e[:] = math.nan
-        self.last_error = e
+        if self._error is None:
+            t, x, leaders, scheme, target = self._tracked
+            e = np.full(4, math.nan)
+            try:
+                y, _ = formation_output(scheme, x, leaders, self.params, self.config.yaw_relative)
+                error_into(scheme, y, target.at(t), e)
+            except (ValueError, ArithmeticError):
+                e[:] = math.nan
+            self._error = e
+        return self._error
 
     def reset(self) -> None:
         """Forget the solution (a re-init or a rejoin): the next update starts again."""
@@ -313,6 +326,8 @@ def exercise(params: HeliParams, config: ControllerConfig, period_s: float, path
     for _name, step, x, inputs in sample_steps(params, config, period_s, path):
         step.update(0.0, x, inputs, None)
         step.track_error(0.0, x, inputs)
+        if not np.all(np.isfinite(step.last_error)):  # computed when read: its kernels too
+            raise RuntimeError(f"{_name}: the sample step has no formation error")
         step.leader_inputs(period_s, {101: LeaderData(0, x), 102: LeaderData(0, x)})
         plan = step.own_plan(0.0, x)
         if plan is not None:
