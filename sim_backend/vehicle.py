@@ -653,8 +653,8 @@ class SimVehicle:
             ms = round(self.t * 1000.0) if r is None else r.boot_us // 1000
             x = self._x_list
             if name == "ATTITUDE":
-                return self.codec.encode_scalars(mav.MAVLink_attitude_message, ms, *x[6:12])
-            return self.codec.encode_scalars(mav.MAVLink_local_position_ned_message, ms, *x[0:6])
+                return self.codec.encode_values(mav.MAVLink_attitude_message, ms, *x[6:12])
+            return self.codec.encode_values(mav.MAVLink_local_position_ned_message, ms, *x[0:6])
         return self.codec.encode(self._build(name))
 
     def _build(self, name: str):

@@ -106,6 +106,18 @@ class Plan:
         object.__setattr__(self, "points", p)
         object.__setattr__(self, "coeffs", _TO_POWER @ p)
 
+    @classmethod
+    def checked(cls, t_s: float, duration_s: float, points: np.ndarray) -> Plan:
+        """A plan of values known to be valid (a kernel's fit of a finite
+        rollout, a decoded plan ``bezier_to_plan`` has checked): built
+        without checking them again, as it is every step."""
+        plan = object.__new__(cls)
+        object.__setattr__(plan, "t_s", t_s)
+        object.__setattr__(plan, "duration_s", duration_s)
+        object.__setattr__(plan, "points", points)
+        object.__setattr__(plan, "coeffs", _TO_POWER @ points)
+        return plan
+
     def sample(self, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(value, rate, second rate), each (len(tau), 4), of [p (3), yaw] at
         ``tau`` seconds after the plan's start. Beyond its end the plan goes
@@ -174,7 +186,7 @@ def fit_plan(t_s: float, states: np.ndarray, dtau: float) -> Plan | None:
         return None
     points = np.empty((N_POINTS, 4))
     _fit_into(states, _fit_matrix(n1), points)
-    return Plan(float(t_s), float(duration), points)
+    return Plan.checked(float(t_s), float(duration), points)
 
 
 def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_gap_s: float) -> Plan | None:
@@ -200,7 +212,7 @@ def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_
     w = 1.0 - math.exp(-dt / time_constant_s)
     points = np.empty((N_POINTS, 4))
     _blend_into(prev.coeffs, prev.duration_s, dt, new.points, new.duration_s, _fit_matrix(BLEND_SAMPLES), w, points)
-    return Plan(new.t_s, new.duration_s, points)
+    return Plan.checked(new.t_s, new.duration_s, points)
 
 
 # blend_plan samples the older plan at this many points over the new span
@@ -231,6 +243,56 @@ def _blend_into(prev_c, prev_T, dt, new_points, new_T, M, w, out):
             if c == 3:
                 refit += two_pi * turns
             out[r, c] = w * new_points[r, c] + (1.0 - w) * refit
+
+
+def shared_plan(
+    prev: Plan | None,
+    t_s: float,
+    x0: np.ndarray,
+    U: np.ndarray,
+    nb: int,
+    dtau: float,
+    hp: np.ndarray,
+    dist: np.ndarray,
+    time_constant_s: float,
+    max_gap_s: float,
+    X: np.ndarray,
+    XD: np.ndarray,
+) -> Plan | None:
+    """What a controller shares after an update, in one kernel call:
+    ``blend_plan(prev, fit_plan(t_s, rollout, dtau), time_constant_s,
+    max_gap_s)`` of its rollout (``rollout_into`` into the buffers X, XD)."""
+    n1 = X.shape[0]
+    duration = (n1 - 1) * dtau
+    if not duration >= MIN_DURATION_S:
+        return None
+    dt = t_s - prev.t_s if prev is not None else 0.0
+    blend = prev is not None and time_constant_s > 0.0 and 0.0 < dt <= max_gap_s
+    w = 1.0 - math.exp(-dt / time_constant_s) if blend else 1.0
+    prev_c = prev.coeffs if blend else _TO_POWER
+    prev_T = prev.duration_s if blend else 1.0
+    points = np.empty((N_POINTS, 4))
+    fit, refit = _fit_matrix(n1), _fit_matrix(BLEND_SAMPLES)
+    if not _share_into(x0, U, nb, dtau, hp, dist, X, XD, fit, blend, prev_c, prev_T, dt, w, refit, points):
+        return None
+    return Plan.checked(float(t_s), float(duration), points)
+
+
+@njit
+def _share_into(x0, U, nb, dtau, hp, dist, X, XD, fit, blend, prev_c, prev_T, dt, w, refit, out):
+    """The kernel of ``shared_plan``; False if the rollout is not finite."""
+    rollout_into(x0, U, nb, dtau, hp, dist, X, XD)
+    for i in range(X.shape[0]):
+        for k in range(X.shape[1]):
+            if not math.isfinite(X[i, k]):
+                return False
+    if not blend:
+        _fit_into(X, fit, out)
+        return True
+    new = np.empty_like(out)
+    _fit_into(X, fit, new)
+    _blend_into(prev_c, prev_T, dt, new, (X.shape[0] - 1) * dtau, refit, w, out)
+    return True
 
 
 @njit
@@ -319,4 +381,5 @@ __all__ = [
     "fit_plan",
     "plan_forecast",
     "rollout_into",
+    "shared_plan",
 ]

@@ -18,7 +18,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.dynamics import hover_trim, rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
-from companion.core.plan import N_POINTS, Plan, blend_plan, fit_plan, plan_forecast
+from companion.core.plan import N_POINTS, Plan, plan_forecast, shared_plan
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -49,9 +49,12 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
         leaders[:, 0] += 4.0 + 4.0 * np.arange(n_leaders)
         nodes, rates = constant_velocity_forecast(leaders, ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(n_leaders))
         ctrl.update(0.0, x, nodes, period, leader_rates=rates)
-        _, states = ctrl.planned_states(x)
-        # A horizon long enough to be shared (at t = 0 it has no length yet).
-        blend_plan(fit_plan(0.0, states, 0.05), fit_plan(period, states, 0.05), 0.01, 1.0)
+        ctrl.planned_states(x)
+        # The plan a leader shares, fitted and then blended, on a horizon long
+        # enough to be shared (at t = 0 it has no length yet).
+        ocp, buffers = ctrl.ocp, (np.empty((ctrl.ocp.n_steps + 1, NX)), np.empty((ctrl.ocp.n_steps + 1, NX)))
+        for prev in (None, Plan(0.0, 1.0, np.zeros((N_POINTS, 4)))):
+            shared_plan(prev, period, x, ctrl.U, ocp.block, 0.05, ocp.model.packed, np.zeros(6), 0.01, 1.0, *buffers)
         plan_forecast(Plan(0.0, 1.0, np.zeros((N_POINTS, 4))), x, 0.0, 0.0, ctrl.ocp.n_steps, ctrl.ocp.dtau)
         target = FormationTarget(scheme, np.array(desired), start=np.array(desired), t_start=0.0, duration=1.0)
         if scheme != TRACK:

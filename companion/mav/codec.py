@@ -35,7 +35,7 @@ except ImportError:  # pragma: no cover
 mav = mavlink2
 
 
-_SCALAR_SPECS: dict[type, tuple] = {}
+_ENCODE_SPECS: dict[type, tuple] = {}
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -73,11 +73,28 @@ def split_frames(data: bytes) -> list[tuple[int, int]] | None:
 
 
 def _decode_plan(cls: type) -> tuple:
-    """(class, unpacker, crc_extra, [(start, length)] per constructor argument)."""
+    """(class, unpacker, crc_extra, [(start, length)] per constructor argument;
+    length 0: a char field, whose NULs pymavlink strips)."""
     lengths = list(cls.lengths)
     starts = [sum(lengths[:k]) for k in range(len(lengths))]
-    fields = [(starts[o], lengths[o]) for o in cls.orders]
+    fields = [(starts[o], 0 if cls.fieldtypes[k] == "char" else lengths[o]) for k, o in enumerate(cls.orders)]
     return cls, cls.unpacker, cls.crc_extra, fields
+
+
+def _encode_plan(cls: type) -> tuple:
+    """(packer, id, crc_extra, wire): ``wire`` the (constructor index,
+    array length or 0) of each field in wire order, or None when the wire
+    order is the constructor's and no field is an array (no reordering)."""
+    plain = list(cls.fieldnames) == list(cls.ordered_fieldnames) and not any(cls.array_lengths)
+    wire = None
+    if not plain:
+        index = {name: k for k, name in enumerate(cls.fieldnames)}
+        wire = []
+        for w, name in enumerate(cls.ordered_fieldnames):  # array_lengths is in wire order
+            k = index[name]
+            # A char array packs as one bytes value (struct's "Ns").
+            wire.append((k, 0 if cls.fieldtypes[k] == "char" else cls.array_lengths[w]))
+    return cls.unpacker, cls.id, cls.crc_extra, wire
 
 
 _FAST_DECODE = {
@@ -88,6 +105,9 @@ _FAST_DECODE = {
         mavlink2.MAVLink_local_position_ned_message,
         mavlink2.MAVLink_set_actuator_control_target_message,
         mavlink2.MAVLink_odometry_message,
+        mavlink2.MAVLink_trajectory_representation_bezier_message,
+        mavlink2.MAVLink_named_value_float_message,
+        mavlink2.MAVLink_named_value_int_message,
     )
 }
 
@@ -142,22 +162,30 @@ class Codec:
         mav_.total_bytes_sent += len(buf)
         return buf
 
-    def encode_scalars(self, cls: type, *values: float) -> bytes:
+    def encode_values(self, cls: type, *values: Any) -> bytes:
         """The frame ``cls(*values).pack()`` would give, built without the
-        message object: the simulator sends two of these per vehicle per
-        step. Only for messages of scalar fields whose wire order is their
-        declaration order (checked); signing falls back to pymavlink."""
+        message object: for the messages sent at the control rate (a
+        vehicle's state, a companion's state, plan and rotor command).
+        ``values`` in the constructor's order, arrays as sequences of their
+        length; signing falls back to pymavlink."""
         if self.signing is not None:
             return self.encode(cls(*values))
         self.counters["tx_messages"] += 1
         mav_ = self.mav
-        spec = _SCALAR_SPECS.get(cls)
+        spec = _ENCODE_SPECS.get(cls)
         if spec is None:
-            if list(cls.fieldnames) != list(cls.ordered_fieldnames) or any(cls.array_lengths):
-                raise TypeError(f"{cls.__name__} is not a plain scalar message")
-            spec = _SCALAR_SPECS[cls] = (cls.unpacker, cls.id, cls.crc_extra)
-        unpacker, msgid, crc_extra = spec
-        payload = unpacker.pack(*values)
+            spec = _ENCODE_SPECS[cls] = _encode_plan(cls)
+        unpacker, msgid, crc_extra, wire = spec
+        if wire is None:
+            payload = unpacker.pack(*values)
+        else:
+            flat: list = []
+            for k, length in wire:
+                if length:
+                    flat.extend(values[k])
+                else:
+                    flat.append(values[k])
+            payload = unpacker.pack(*flat)
         plen = len(payload)
         while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
             plen -= 1
@@ -295,7 +323,8 @@ class Codec:
         if plen < unpacker.size:
             payload = payload + bytes(unpacker.size - plen)
         t = unpacker.unpack(payload[: unpacker.size])
-        m = cls(*[t[a] if length == 1 else list(t[a : a + length]) for a, length in fields])
+        # length 1: a scalar; more: an array; 0: a char field, NULs stripped.
+        m = cls(*[t[a] if n == 1 else list(t[a : a + n]) if n else t[a].rstrip(b"\x00") for a, n in fields])
         msgid = frame[7] | frame[8] << 8 | frame[9] << 16
         m._header = mavlink2.MAVLink_header(msgid, frame[2], frame[3], plen, frame[4], frame[5], frame[6])
         m._payload = payload[:plen]

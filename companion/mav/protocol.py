@@ -231,9 +231,17 @@ def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, fl
 def state_to_odometry(x: np.ndarray, t_us: int):
     """The 12-state -> ODOMETRY (NED pose; twist in the body frame, FRD), as
     companions share their state and the SITL streams it."""
+    return mav.MAVLink_odometry_message(*odometry_values(x, t_us))
+
+
+_NAN21 = (math.nan,) + (0.0,) * 20  # covariance unknown
+
+
+def odometry_values(x: np.ndarray, t_us: int) -> tuple:
+    """``state_to_odometry``'s message as its constructor's values (what
+    ``Codec.encode_values`` takes: the hot path, no message object)."""
     vb = rotation(x[6], x[7], x[8]).T @ x[3:6]
-    nan21 = [math.nan] + [0.0] * 20  # covariance unknown
-    return mav.MAVLink_odometry_message(
+    return (
         t_us,
         mav.MAV_FRAME_LOCAL_NED,
         mav.MAV_FRAME_BODY_FRD,
@@ -247,8 +255,8 @@ def state_to_odometry(x: np.ndarray, t_us: int):
         x[9],
         x[10],
         x[11],
-        nan21,
-        nan21,
+        _NAN21,
+        _NAN21,
         0,
         mav.MAV_ESTIMATOR_TYPE_NAIVE,
         100,
@@ -266,27 +274,32 @@ def plan_to_bezier(plan: Plan, t_us: int):
     waypoint": i T / 4 for the control point i of a curve of duration T (the
     receiver reads the duration from the last valid point). Yaw is continuous
     (not wrapped), so that the curve between the points is the plan's."""
-    p = plan.points
+    return mav.MAVLink_trajectory_representation_bezier_message(*bezier_values(plan, t_us))
+
+
+def bezier_values(plan: Plan, t_us: int) -> tuple:
+    """``plan_to_bezier``'s message as its constructor's values."""
+    p = plan.points.T.tolist()
     delta = [plan.duration_s * i / DEGREE for i in range(N_POINTS)]
-    return mav.MAVLink_trajectory_representation_bezier_message(
-        t_us, N_POINTS, list(p[:, 0]), list(p[:, 1]), list(p[:, 2]), delta, list(p[:, 3])
-    )
+    return (t_us, N_POINTS, p[0], p[1], p[2], delta, p[3])
 
 
-def bezier_to_plan(m) -> Plan | None:
-    """TRAJECTORY_REPRESENTATION_BEZIER -> a ``Plan``; None if it is not one
-    heliform can fly against (another number of points, non-finite or
-    absurd values: then the follower forecasts at constant velocity)."""
+def bezier_to_plan(m, epoch_us: int = 0) -> Plan | None:
+    """TRAJECTORY_REPRESENTATION_BEZIER -> a ``Plan`` starting at
+    ``time_usec - epoch_us``; None if it is not one heliform can fly against
+    (another number of points, non-finite or absurd values: then the
+    follower forecasts at constant velocity)."""
     if m.valid_points != N_POINTS:
         return None
     duration = m.delta[N_POINTS - 1]
-    values = (*m.pos_x, *m.pos_y, *m.pos_z, *m.pos_yaw)
-    if not (all(math.isfinite(v) for v in values) and math.isfinite(duration) and 0.0 < duration <= MAX_PLAN_S):
+    if not (math.isfinite(duration) and 0.0 < duration <= MAX_PLAN_S):
         return None
-    if max(abs(v) for v in values[: 3 * N_POINTS]) > MAX_POSITION_M or max(abs(v) for v in m.pos_yaw) > 1e3:
+    points = np.array((m.pos_x, m.pos_y, m.pos_z, m.pos_yaw), dtype=float).T
+    if not np.isfinite(points).all():
         return None
-    points = np.column_stack([m.pos_x, m.pos_y, m.pos_z, m.pos_yaw]).astype(float)
-    return Plan(m.time_usec * 1e-6, float(duration), points)
+    if np.abs(points[:, 0:3]).max() > MAX_POSITION_M or np.abs(points[:, 3]).max() > 1e3:
+        return None
+    return Plan.checked((int(m.time_usec) - epoch_us) * 1e-6, float(duration), np.ascontiguousarray(points))
 
 
 def role_to_command(role: Role, target_sysid: int) -> object:

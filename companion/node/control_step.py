@@ -23,7 +23,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
 from companion.core.path import VirtualLeader
-from companion.core.plan import Plan, blend_plan, fit_plan, plan_forecast
+from companion.core.plan import Plan, plan_forecast
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
 from companion.core.target import FormationTarget
@@ -187,9 +187,8 @@ class ControlStep:
         too short just after a start, or forecasts by constant velocity)."""
         if self.controller is None or self.config.leader_forecast != "horizon":
             return None
-        dtau, states = self.controller.planned_states(x)
         c = self.config
-        self._plan = blend_plan(self._plan, fit_plan(t, states, dtau), c.horizon_smoothing_s, c.horizon_max_age_s)
+        self._plan = self.controller.shared_plan(t, x, self._plan, c.horizon_smoothing_s, c.horizon_max_age_s)
         return self._plan
 
     def _config(self) -> ControllerConfig:

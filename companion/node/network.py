@@ -13,7 +13,6 @@ peer's state and its time stamp -- is data, never a clock.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import socket
 from collections import Counter
@@ -29,9 +28,9 @@ from companion.mav.protocol import (
     ROLE_COMMAND,
     ack,
     bezier_to_plan,
+    bezier_values,
     odometry_to_state,
-    plan_to_bezier,
-    state_to_odometry,
+    odometry_values,
 )
 from companion.node.control_step import LeaderData
 
@@ -116,13 +115,17 @@ class FormationNetwork:
         followers, neighbours for collision avoidance, a curious ground
         station) with SET_MESSAGE_INTERVAL for ODOMETRY."""
         self.own = (x, t_us)
-        data = self.codec.encode(state_to_odometry(x, t_us + self.epoch_us))
-        data += self._plan_frame()
+        data = self._state_frames(x, t_us)
         for addr, until in list(self.subscribers.items()):
             if now > until:
                 del self.subscribers[addr]
                 continue
             self.send_bytes(data, addr)
+
+    def _state_frames(self, x: np.ndarray, t_us: int) -> bytes:
+        """Our state's ODOMETRY and our plan's frame, for one datagram."""
+        odometry = odometry_values(x, t_us + self.epoch_us)
+        return self.codec.encode_values(mav.MAVLink_odometry_message, *odometry) + self._plan_frame()
 
     def _plan_frame(self) -> bytes:
         """Our plan's frame to go in the state's datagram (b"" without one):
@@ -130,7 +133,10 @@ class FormationNetwork:
         it -- lockstep needs no second wait, and a lost datagram loses both."""
         if self.plan is None:
             return b""
-        return self.codec.encode(plan_to_bezier(self.plan, round(self.plan.t_s * 1e6) + self.epoch_us))
+        t_us = round(self.plan.t_s * 1e6) + self.epoch_us
+        return self.codec.encode_values(
+            mav.MAVLink_trajectory_representation_bezier_message, *bezier_values(self.plan, t_us)
+        )
 
     def subscribe(self, wanted: set[int], now: float, force: bool = False) -> None:
         """Ask each peer in ``wanted`` for its state stream; renewed every
@@ -202,9 +208,7 @@ class FormationNetwork:
                     self.peers[src] = LeaderData(t_us, x)
                 self.known.add(src)
             elif kind == "TRAJECTORY_REPRESENTATION_BEZIER" and src != self.sysid:
-                plan = bezier_to_plan(m)
-                if plan is not None and self.epoch_us:
-                    plan = dataclasses.replace(plan, t_s=(int(m.time_usec) - self.epoch_us) * 1e-6)
+                plan = bezier_to_plan(m, self.epoch_us)
                 if plan is None:
                     self.counters["rejected_peer_plan"] += 1
                     continue
@@ -259,9 +263,7 @@ class FormationNetwork:
                 # waiting for it), encoded anew: with signing, the same bytes again
                 # would be a replay to a follower that had them before its lapse.
                 x, t_us = self.own
-                self.send_bytes(
-                    self.codec.encode(state_to_odometry(x, t_us + self.epoch_us)) + self._plan_frame(), addr
-                )
+                self.send_bytes(self._state_frames(x, t_us), addr)
         self.send(ack(m.command, mav.MAV_RESULT_ACCEPTED, 0, src, comp), addr)
 
     def alive(self, sysid: int, now: float, within_s: float) -> bool:

@@ -108,10 +108,9 @@ def status_frames(codec: Codec, s: Status) -> bytes:
         "lead2": lead[1],
         "misses": s.deadline_misses,
     }
-    frames = [
-        codec.encode(mav.MAVLink_named_value_float_message(ms, k.encode(), float32(v))) for k, v in floats.items()
-    ]
-    frames += [codec.encode(mav.MAVLink_named_value_int_message(ms, k.encode(), int(v))) for k, v in ints.items()]
+    nvf, nvi = mav.MAVLink_named_value_float_message, mav.MAVLink_named_value_int_message
+    frames = [codec.encode_values(nvf, ms, k.encode(), float32(v)) for k, v in floats.items()]
+    frames += [codec.encode_values(nvi, ms, k.encode(), int(v)) for k, v in ints.items()]
     return b"".join(frames)
 
 

@@ -91,7 +91,7 @@ class VehicleLink:
         self.mode = -1
         self.armed = False
         self.repeated = False  # the current state came again (lockstep: a datagram may be lost)
-        self._last_command = None  # (stamp_ms, message builder) of the last set-point
+        self._last_command = None  # (stamp_ms, message class, its values) of the last set-point
         self.period = period_s
         self.config = frame
         self.group_frame = frame.frame == "group"
@@ -358,19 +358,22 @@ class VehicleLink:
     # ------------------------------------------------------------ out
 
     def send(self, msg) -> None:
-        if not self.link.send(self.codec.encode(msg)):
+        self._send_bytes(self.codec.encode(msg))
+
+    def _send_bytes(self, data: bytes) -> None:
+        if not self.link.send(data):
             self.counters["tx_errors"] += 1
+
+    def _set_point(self, stamp_ms: int, cls: type, values: tuple) -> None:
+        """Send the step's set-point, kept to be sent again (``repeat_command``)."""
+        self._last_command = (stamp_ms, cls, values)
+        self._send_bytes(self.codec.encode_values(cls, *values))
 
     def command(self, u: np.ndarray, stamp_ms: int, params: HeliParams) -> None:
         """SET_ACTUATOR_CONTROL_TARGET for step ``stamp_ms`` (docs/actuators.md)."""
         controls = input_to_controls(u, params).tolist()
-        sysid = self.sysid
-
-        def build():
-            return mav.MAVLink_set_actuator_control_target_message(stamp_ms * 1000, 0, sysid, 1, controls)
-
-        self._last_command = (stamp_ms, build)
-        self.send(build())
+        values = (stamp_ms * 1000, 0, self.sysid, 1, controls)
+        self._set_point(stamp_ms, mav.MAVLink_set_actuator_control_target_message, values)
         self.counters["commands"] += 1
 
     def attitude(
@@ -384,13 +387,8 @@ class VehicleLink:
             hover = self.profile.hover_thrust_default if self.profile is not None else 0.5
             self.counters["hover_thrust_assumed"] += 1
         q, body, thrust = attitude_target(euler, rates, main_thrust_n, params, hover)
-        sysid = self.sysid
-
-        def build():
-            return mav.MAVLink_set_attitude_target_message(stamp_ms, sysid, 1, 0, q, *body, thrust)
-
-        self._last_command = (stamp_ms, build)
-        self.send(build())
+        values = (stamp_ms, self.sysid, 1, 0, q, *body, thrust)
+        self._set_point(stamp_ms, mav.MAVLink_set_attitude_target_message, values)
         self.counters["attitude_targets"] += 1
 
     def repeat_command(self) -> bool:
@@ -398,7 +396,8 @@ class VehicleLink:
         would be a replay), if it answered the current state."""
         if self._last_command is None or self._last_command[0] != self.last_ms:
             return False
-        self.send(self._last_command[1]())
+        _, cls, values = self._last_command
+        self._send_bytes(self.codec.encode_values(cls, *values))
         self.counters["commands_repeated"] += 1
         return True
 

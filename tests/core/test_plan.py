@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from support.numerics import random_state
 
-from companion.core.design import ControllerConfig, make_problem
+from companion.core.design import ControllerConfig, make_controller, make_problem
 from companion.core.dynamics import f_c
 from companion.core.formation import L_ALPHA, L_L
 from companion.core.path import PathSpec, VirtualLeader
@@ -174,6 +174,29 @@ def test_fit_and_blend_kernels_match_their_numpy_formulation(rng):
     w = 1.0 - math.exp(-0.01 / 0.03)
     expected = w * plan.points + (1.0 - w) * (np.linalg.pinv(bernstein(np.arange(n1) / (n1 - 1))) @ old)
     np.testing.assert_allclose(blend_plan(prev, plan, 0.03, 0.1).points, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_the_plan_a_controller_shares_is_the_fit_of_its_rollout_blended(params):
+    # Reference: the composition the fused kernel stands for, written with
+    # the separate steps: blend_plan(prev, fit_plan(t, planned_states(x))),
+    # on a flown horizon; only summation order differs, 1e-12.
+    config = ControllerConfig()
+    ctrl = make_controller(params, config, L_ALPHA, np.array([4.0, math.pi, 0.0, 0.0]), 4.0)
+    x = np.zeros(NX)
+    x[2], x[3] = -10.0, 1.0
+    leader = x.copy()
+    leader[0] += 4.0
+    for k in range(150):  # 1.5 s: the horizon has grown past the length worth sharing
+        nodes, rates = constant_velocity_forecast(leader[None], ctrl.ocp.n_steps, ctrl.ocp.dtau, np.zeros(1))
+        ctrl.update(k * 0.01, x, nodes, 0.01, leader_rates=rates)
+    dtau, states = ctrl.planned_states(x)
+    prev = fit_plan(1.48, states[::-1], dtau)
+    for before in (None, prev):
+        want = blend_plan(before, fit_plan(1.49, states, dtau), 0.01, 0.1)
+        got = ctrl.shared_plan(1.49, x, before, 0.01, 0.1)
+        assert (got.t_s, got.duration_s) == (want.t_s, want.duration_s)
+        np.testing.assert_allclose(got.points, want.points, rtol=1e-12, atol=1e-12)
+    assert ctrl.shared_plan(1.49, np.full(NX, np.nan), None, 0.01, 0.1) is None  # a rollout that is not finite
 
 
 @pytest.mark.parametrize("scheme", [L_ALPHA, L_L])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from companion.mav.codec import Codec, mav
 
@@ -27,6 +26,12 @@ def _messages(rng):
         mav.MAVLink_heartbeat_message(4, 0, int(rng.integers(0, 256)), int(rng.integers(0, 2**31)), 4, 3),
         mav.MAVLink_command_long_message(1, 1, 400, 0, *rng.normal(size=7)),
         mav.MAVLink_attitude_message(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # all zeros: a 1-byte payload
+        mav.MAVLink_trajectory_representation_bezier_message(
+            int(rng.integers(0, 2**62)), 5, *(list(rng.normal(size=5)) for _ in range(5))
+        ),
+        mav.MAVLink_named_value_float_message(int(rng.integers(0, 2**31)), b"ferr_m", rng.normal()),
+        mav.MAVLink_named_value_int_message(int(rng.integers(0, 2**31)), b"lead1", int(rng.integers(-9, 9))),
+        mav.MAVLink_named_value_float_message(5, b"abcdefghij", 0.0),  # a name of all 10 chars, a zero value
         mav.MAVLink_odometry_message(
             int(rng.integers(0, 2**62)),
             1,
@@ -43,16 +48,27 @@ def _messages(rng):
     ]
 
 
-def test_scalar_fast_encoder_is_byte_identical_to_pymavlink(rng):
+def test_fast_encoder_is_byte_identical_to_pymavlink(rng):
+    # Reference: pymavlink's own pack, for every message the hot paths build
+    # with encode_values (scalars, reordered fields, arrays, char fields),
+    # with random values and with zeros (MAVLink 2 trims trailing zeros).
     ours, theirs = Codec(7, 1), Codec(7, 1)
-    for _ in range(200):
-        vals = (int(rng.integers(0, 2**31)), *rng.normal(size=6))
-        if rng.random() < 0.2:
-            vals = (vals[0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-        for cls in (mav.MAVLink_attitude_message, mav.MAVLink_local_position_ned_message):
-            assert ours.encode_scalars(cls, *vals) == theirs.encode(cls(*vals))
-    with pytest.raises(TypeError):
-        ours.encode_scalars(mav.MAVLink_set_actuator_control_target_message, 0, 0, 1, 1, [0.0] * 8)
+
+    def cases(zero: bool):
+        r = (lambda n: [0.0] * n) if zero else (lambda n: list(rng.normal(size=n)))
+        stamp = int(rng.integers(0, 2**31))
+        yield mav.MAVLink_attitude_message, (stamp, *r(6))
+        yield mav.MAVLink_local_position_ned_message, (stamp, *r(6))
+        yield mav.MAVLink_odometry_message, (stamp * 1000, 1, 12, *r(3), r(4), *r(6), r(21), r(21), 0, 1, 100)
+        yield mav.MAVLink_trajectory_representation_bezier_message, (stamp * 1000, 5, r(5), r(5), r(5), r(5), r(5))
+        yield mav.MAVLink_set_actuator_control_target_message, (stamp * 1000, 0, 1, 1, r(8))
+        yield mav.MAVLink_set_attitude_target_message, (stamp, 1, 1, 0, r(4), *r(4))
+        yield mav.MAVLink_named_value_float_message, (stamp, b"ferr_m", *r(1))
+        yield mav.MAVLink_named_value_int_message, (stamp, b"cstate", 0 if zero else int(rng.integers(-9, 9)))
+
+    for k in range(200):
+        for cls, vals in cases(zero=k % 5 == 0):
+            assert ours.encode_values(cls, *vals) == theirs.encode(cls(*vals)), cls.__name__
 
 
 def test_decoder_agrees_with_pymavlink_on_valid_and_mutated_frames(rng):

@@ -1,4 +1,4 @@
-"""heliform's use of MAVLink messages: state <-> ODOMETRY, roles <-> COMMAND_LONG.
+"""heliform's use of MAVLink messages: state <-> ODOMETRY, plans <-> BEZIER, roles <-> COMMAND_LONG.
 
 References: the 12-state itself (a round trip through the wire's float32
 fields), the ZYX Euler <-> quaternion identities, and pymavlink's own
@@ -15,14 +15,17 @@ from support.numerics import random_state
 
 from companion.core.dynamics import rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK
+from companion.core.plan import N_POINTS, Plan
 from companion.mav.codec import Codec, mav
 from companion.mav.protocol import (
     COMPANION_COMPID,
     ROLE_COMMAND,
     Role,
     RoleError,
+    bezier_to_plan,
     euler_to_quaternion,
     odometry_to_state,
+    plan_to_bezier,
     role_from_command,
     role_to_command,
     state_to_odometry,
@@ -87,6 +90,35 @@ def test_implausible_odometry_is_refused(field):
     else:
         setattr(m, field, {"x": 1e6, "vx": 500.0, "rollspeed": math.nan}[field])
     assert odometry_to_state(m) is None
+
+
+def test_plan_survives_the_bezier_round_trip_on_the_group_clock():
+    # Reference: the plan itself, through float32 fields (2^-24 relative),
+    # its start read against a group epoch in integer microseconds.
+    rng = np.random.default_rng(5)
+    plan = Plan(12.34, 1.0, rng.normal(0.0, 50.0, (N_POINTS, 4)))
+    epoch_us = 1_700_000_000_000_000
+    got = bezier_to_plan(over_the_wire(plan_to_bezier(plan, 12_340_000 + epoch_us)), epoch_us)
+    assert got.t_s == pytest.approx(12.34, abs=1e-9) and got.duration_s == pytest.approx(1.0, rel=F32)
+    np.testing.assert_allclose(got.points, plan.points, rtol=F32, atol=1e-4)
+
+
+@pytest.mark.parametrize("bad", ["points", "nan", "far", "yaw", "duration", "zero_duration"])
+def test_implausible_plans_are_refused(bad):
+    m = plan_to_bezier(Plan(0.0, 1.0, np.zeros((N_POINTS, 4))), 0)
+    if bad == "points":
+        m.valid_points = 4
+    elif bad == "nan":
+        m.pos_y = [0.0, math.nan, 0.0, 0.0, 0.0]
+    elif bad == "far":
+        m.pos_z = [0.0, 0.0, 0.0, 0.0, 1e6]
+    elif bad == "yaw":
+        m.pos_yaw = [0.0, 0.0, 2e3, 0.0, 0.0]
+    elif bad == "duration":
+        m.delta = [0.0, 0.0, 0.0, 0.0, 120.0]
+    else:
+        m.delta = [0.0] * 5
+    assert bezier_to_plan(m) is None
 
 
 @pytest.mark.parametrize(

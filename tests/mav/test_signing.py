@@ -101,7 +101,7 @@ def test_our_signed_frames_verify_with_pymavlink():
     ref.signing.secret_key = KEY
     for k in range(20):
         data = ours.encode(mav.MAVLink_local_position_ned_message(k, 1.0, 2.0, -3.0, 0, 0, 0))
-        data += ours.encode_scalars(mav.MAVLink_attitude_message, k, 0.1, 0.2, 0.3, 0, 0, 0)
+        data += ours.encode_values(mav.MAVLink_attitude_message, k, 0.1, 0.2, 0.3, 0, 0, 0)
         msgs = ref.parse_buffer(data)
         assert [m.get_type() for m in msgs] == ["LOCAL_POSITION_NED", "ATTITUDE"]
         assert all(m._signed for m in msgs)  # pymavlink checked the signature and the timestamp

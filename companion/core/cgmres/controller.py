@@ -49,7 +49,7 @@ from companion.core.cgmres.update import METHOD_CGMRES, METHOD_NEWTON, step_kern
 from companion.core.jit import HAVE_NUMBA
 from companion.core.observer import DisturbanceObserver
 from companion.core.params import HP_SIZE
-from companion.core.plan import rollout_into
+from companion.core.plan import Plan, rollout_into, shared_plan
 from companion.core.state import NX
 from companion.core.target import T_SIZE, FormationTarget
 
@@ -152,6 +152,7 @@ class Controller:
             raise ValueError(f"unknown method {method!r}; expected 'cgmres' or 'newton'")
         self.method = method
         self._method_id = METHODS[method]
+        self._rollout: tuple[np.ndarray, np.ndarray] | None = None  # shared_plan's buffers (X, XD)
         self.settings = settings or SolverSettings()
         s = self.settings
         self._ocp = ocp
@@ -268,6 +269,19 @@ class Controller:
             np.asarray(x, dtype=float), self.U, ocp.block, dtau, ocp.model.packed, self.observer.disturbance, X, XD
         )
         return dtau, X
+
+    def shared_plan(self, t: float, x: np.ndarray, prev: Plan | None, time_constant_s: float, max_gap_s: float):
+        """The Bézier of ``planned_states(x)`` at ``t``, smoothed against the
+        plan shared before (``plan.shared_plan``; None if there is nothing
+        to share), without allocating the rollout."""
+        ocp = self._ocp
+        if self._rollout is None or self._rollout[0].shape[0] != ocp.n_steps + 1:
+            self._rollout = (np.empty((ocp.n_steps + 1, NX)), np.empty((ocp.n_steps + 1, NX)))
+        X, XD = self._rollout
+        x = np.asarray(x, dtype=float)
+        dist = self.observer.disturbance
+        hp = ocp.model.packed
+        return shared_plan(prev, t, x, self.U, ocp.block, self.horizon_dt, hp, dist, time_constant_s, max_gap_s, X, XD)
 
     def residual_norm(self, x: np.ndarray) -> float:
         """|F(t, x, U)| of the current solution with the horizon inputs of
