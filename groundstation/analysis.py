@@ -9,6 +9,7 @@ summary; the clock from the simulator's.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -23,21 +24,67 @@ class TlogError(ValueError):
 
 
 def read_tlog(path: str | Path) -> list:
-    """(unix time [s], message) of every decodable frame of a tlog, read with
-    pymavlink's own tlog reader: it resynchronises after a damaged record
-    instead of stopping there. TlogError for a file that does not even
-    start like a tlog (an 8-byte time stamp, then a MAVLink frame)."""
+    """(unix time [s], message) of every decodable frame of a tlog. A log of
+    whole records (what ``fly`` writes) is read record by record with the
+    codec's frame decoder; one with a damaged record anywhere is read with
+    pymavlink's own tlog reader, which resynchronises after it instead of
+    stopping there. TlogError for a file that does not even start like a
+    tlog (an 8-byte time stamp, then a MAVLink frame). The summary and the
+    plots of a flight both read its log: the second read of an unchanged
+    file is the first one's list."""
+    path = Path(path)
+    st = path.stat()
+    return _read_tlog(str(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=2)
+def _read_tlog(path: str, size: int, mtime_ns: int) -> list:
+    with open(path, "rb") as f:
+        data = f.read()
+    if len(data) == 0:
+        return []
+    if len(data) < 9 or data[8] not in (0xFD, 0xFE):
+        raise TlogError(f"{path}: not a MAVLink telemetry log (tlog): no MAVLink frame where its first one belongs")
+    out = _whole_records(data)
+    return out if out is not None else _read_resync(path)
+
+
+def _whole_records(data: bytes) -> list | None:
+    """The records of a tlog of whole, valid records; None at the first
+    that is not one (a final record cut short by a killed writer is left
+    out, as pymavlink's reader leaves it)."""
+    from companion.mav.codec import Codec
+
+    codec = Codec(255, 190)
+    out = []
+    pos, n = 0, len(data)
+    while pos + 9 <= n:
+        magic = data[pos + 8]
+        if magic == 0xFD:
+            if pos + 11 > n:
+                break
+            end = pos + 8 + data[pos + 9] + 12 + (13 if data[pos + 10] & 1 else 0)
+        elif magic == 0xFE:
+            end = pos + 8 + data[pos + 9] + 8
+        else:
+            return None
+        if end > n:
+            break
+        m = codec.decode_frame(data[pos + 8 : end])
+        if m is None:
+            return None
+        t = int.from_bytes(data[pos : pos + 8], "big") * 1.0e-6
+        m._timestamp = t
+        out.append((t, m))
+        pos = end
+    return out
+
+
+def _read_resync(path: str) -> list:
     from pymavlink import mavutil
 
-    path = Path(path)
-    with path.open("rb") as f:
-        head = f.read(9)
-    if len(head) == 0:
-        return []
-    if len(head) < 9 or head[8] not in (0xFD, 0xFE):
-        raise TlogError(f"{path}: not a MAVLink telemetry log (tlog): no MAVLink frame where its first one belongs")
     # mavlogfile, not mavlink_connection: that one would run a file whose path has /bin/ in it.
-    log = mavutil.mavlogfile(str(path))
+    log = mavutil.mavlogfile(path)
     out = []
     try:
         while (m := log.recv_match()) is not None:

@@ -115,6 +115,31 @@ def test_the_tlog_reader_reads_past_a_damaged_record(tmp_path):
     assert stamps == sorted(stamps) and abs(stamps[0] - __import__("time").time()) < 3600
 
 
+def test_the_fast_tlog_reader_agrees_with_pymavlinks(tmp_path):
+    """Reference: pymavlink's tlog reader, on a log of whole records of
+    every kind a flight writes (the fast reader's case), and the same log
+    cut short in its last record (a killed flight's)."""
+    from groundstation.analysis import _read_resync, _whole_records
+
+    tlog = tmp_path / "flight.tlog"
+    _synthetic_tlog(tlog)
+    log = TlogWriter(tlog)
+    companion = Codec(2, 191)
+    log.write(companion.encode(mav.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)))
+    log.write(companion.encode(mav.MAVLink_named_value_int_message(10, b"cstate", 3)))
+    log.write(companion.encode(mav.MAVLink_trajectory_representation_bezier_message(5, 5, *([0.5] * 5,) * 5)))
+    log.close()
+    data = tlog.read_bytes()
+    for cut in (data, data[:-3]):
+        (tmp_path / "cut.tlog").write_bytes(cut)
+        want = _read_resync(str(tmp_path / "cut.tlog"))
+        got = _whole_records(cut)
+        assert len(got) == len(want) > 50
+        for (ta, a), (tb, b) in zip(got, want, strict=True):
+            assert ta == tb and a.get_type() == b.get_type() and a.get_srcSystem() == b.get_srcSystem()
+            assert str(a.to_dict()) == str(b.to_dict())
+
+
 def test_plot_out_creates_its_folder(tmp_path):
     pytest.importorskip("matplotlib")
     tlog = tmp_path / "flight.tlog"
