@@ -37,6 +37,35 @@ import numpy as np
 
 from companion.config.fleet import FleetSpec, VehicleOverrides
 from companion.core.geodesy import GeoPoint, LocalFrame
+from companion.core.jit import njit
+
+TWO_PI = 2.0 * math.pi
+
+
+@njit
+def _measure_into(a, b, w, rot, shift, bias, glitch, z, pos_sd, vel_sd, att_sd, rate_sd, out):
+    """One autopilot's report ``out`` (12,) of the truth ``a + w (b - a)``
+    (the angles the short way round): position and velocity in its EKF
+    frame (``rot``, ``shift``) with its bias, glitch and white noise, the
+    angles and rates with theirs; ``z`` its 15 standard normal draws
+    (position 0:3, bias 3:6, velocity 6:9, angles 9:12, rates 12:15)."""
+    truth = np.empty(12)
+    for k in range(12):
+        truth[k] = a[k] + w * (b[k] - a[k])
+    for k in range(6, 9):
+        d = (b[k] - a[k] + math.pi) % TWO_PI - math.pi
+        truth[k] = a[k] + w * d
+    for r in range(3):
+        p = 0.0
+        v = 0.0
+        for c in range(3):
+            p += rot[r, c] * truth[c]
+            v += rot[r, c] * truth[3 + c]
+        out[r] = p + shift[r] + bias[r] + glitch[r] + z[r] * pos_sd[r]
+        out[3 + r] = v + z[6 + r] * vel_sd[r]
+        out[6 + r] = truth[6 + r] + att_sd[r] * z[9 + r]
+        out[9 + r] = truth[9 + r] + rate_sd * z[12 + r]
+    out[8] = (out[8] + math.pi) % TWO_PI - math.pi
 
 
 @dataclass
@@ -138,6 +167,14 @@ class Sensors:
         for v, nav in zip(self.vehicles, self.nav, strict=True):
             # The bias starts in its stationary distribution.
             v.bias = rng.standard_normal(3) * np.array([nav.pos_bias_m[0], nav.pos_bias_m[0], nav.pos_bias_m[1]])
+        # Per vehicle: the white noise's and the bias's standard deviations
+        # as (north, east, down) vectors.
+        self._pos_sd = [np.array([n.pos_white_m[0], n.pos_white_m[0], n.pos_white_m[1]]) for n in self.nav]
+        self._vel_sd = [np.array([n.vel_white_mps[0], n.vel_white_mps[0], n.vel_white_mps[1]]) for n in self.nav]
+        self._bias_sd = [np.array([n.pos_bias_m[0], n.pos_bias_m[0], n.pos_bias_m[1]]) for n in self.nav]
+        deg = math.pi / 180.0
+        self._att_sd = np.array([spec.attitude_noise_deg, spec.attitude_noise_deg, spec.yaw_noise_deg]) * deg
+        self._rate_sd = spec.rate_noise_dps * deg
         self._history: deque[tuple[float, np.ndarray]] = deque()
         self._horizon_s = (spec.estimator_latency_ms + spec.link_delay_ms + spec.link_jitter_ms) * 1e-3 + 0.05
         self._faults = sorted(spec.faults, key=lambda f: f.at_s)
@@ -177,9 +214,9 @@ class Sensors:
         z = self.rng.standard_normal((self.n, 15))
         jitter = self.rng.uniform(0.0, 1.0, self.n)
         self._faults_at(t, dt)
-        deg = math.pi / 180.0
-        att_sd = np.array([spec.attitude_noise_deg, spec.attitude_noise_deg, spec.yaw_noise_deg]) * deg
-        rate_sd = spec.rate_noise_dps * deg
+        delay_s = spec.link_delay_ms * 1e-3
+        jitter_s = spec.link_jitter_ms * 1e-3
+        latency_s = spec.estimator_latency_ms * 1e-3
         for i, v in enumerate(self.vehicles):
             r = self.readings[i]
             if t < v.offline_until:
@@ -194,45 +231,47 @@ class Sensors:
             if dt > 0 and (h > 0 or vert > 0):
                 # First-order Gauss-Markov: stationary sd kept for any dt.
                 a = math.exp(-dt / nav.bias_tau_s)
-                sd = np.array([h, h, vert]) * math.sqrt(1.0 - a * a)
-                v.bias = a * v.bias + sd * z[i, 3:6]
-            s_link = t - (spec.link_delay_ms + spec.link_jitter_ms * jitter[i]) * 1e-3
+                v.bias = a * v.bias + self._bias_sd[i] * (math.sqrt(1.0 - a * a) * z[i, 3:6])
+            s_link = t - (delay_s + jitter_s * jitter[i])
             s_link = max(s_link, v.last_sample_t + 1e-3) if v.last_sample_t > -math.inf else s_link
             s_link = min(s_link, t)
             v.last_sample_t = s_link
-            truth = self._truth_at(i, s_link - spec.estimator_latency_ms * 1e-3)
-            m = r.x
-            m[0:3] = v.rot @ truth[0:3] + v.shift + v.bias + v.glitch
-            m[0:3] += z[i, 0:3] * np.array([nav.pos_white_m[0], nav.pos_white_m[0], nav.pos_white_m[1]])
-            m[3:6] = v.rot @ truth[3:6] + z[i, 6:9] * np.array(
-                [nav.vel_white_mps[0], nav.vel_white_mps[0], nav.vel_white_mps[1]]
+            x0, x1, w = self._bracket(s_link - latency_s)
+            _measure_into(
+                x0[i],
+                x1[i],
+                w,
+                v.rot,
+                v.shift,
+                v.bias,
+                v.glitch,
+                z[i],
+                self._pos_sd[i],
+                self._vel_sd[i],
+                self._att_sd,
+                self._rate_sd,
+                r.x,
             )
-            m[6:9] = truth[6:9] + att_sd * z[i, 9:12]
-            m[8] = (m[8] + math.pi) % (2 * math.pi) - math.pi
-            m[9:12] = truth[9:12] + rate_sd * z[i, 12:15]
             r.boot_us = max(v.boot_us(s_link), 0)
             r.origin = v.origin
             r.origin_version = v.origin_version
             r.boot_version = v.boot_version
 
-    def _truth_at(self, i: int, s: float) -> np.ndarray:
-        """Vehicle i's truth at simulated time s, linear between steps (the angles unwrapped)."""
+    def _bracket(self, s: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """The truth at simulated time s as (states before, states after,
+        weight): linear between the two steps around s, the last (first)
+        states beyond the history's ends."""
         hist = self._history
         if s >= hist[-1][0]:
-            return hist[-1][1][i]
+            return hist[-1][1], hist[-1][1], 0.0
         if s <= hist[0][0]:
-            return hist[0][1][i]
+            return hist[0][1], hist[0][1], 0.0
         for k in range(len(hist) - 1, 0, -1):
             t0, x0 = hist[k - 1]
             if t0 <= s:
                 t1, x1 = hist[k]
-                w = (s - t0) / (t1 - t0)
-                a, b = x0[i], x1[i]
-                out = a + w * (b - a)
-                d = (b[6:9] - a[6:9] + math.pi) % (2 * math.pi) - math.pi
-                out[6:9] = a[6:9] + w * d
-                return out
-        return hist[0][1][i]
+                return x0, x1, (s - t0) / (t1 - t0)
+        return hist[0][1], hist[0][1], 0.0
 
     def _faults_at(self, t: float, dt: float) -> None:
         for f in self._faults:

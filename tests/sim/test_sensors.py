@@ -91,6 +91,34 @@ def test_perfect_preset_is_exact():
         assert np.allclose(r.x, x[i], atol=1e-9)  # the origin is home: only the ECEF round trip's rounding
 
 
+def test_the_measurement_kernel_is_its_numpy_formulation():
+    # Reference: the report written with numpy for random inputs -- the truth
+    # interpolated between two states (angles the short way round, across
+    # +-pi), into the EKF frame, plus bias, glitch and scaled draws, yaw
+    # wrapped; only summation order differs, 1e-12.
+    from sim_backend.sensors import _measure_into
+
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        a, b = rng.normal(0.0, 5.0, 12), rng.normal(0.0, 5.0, 12)
+        a[8], b[8] = 3.1, -3.1
+        w = rng.uniform()
+        rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        shift, bias, glitch, pos_sd, vel_sd, att_sd = (rng.normal(size=3) for _ in range(6))
+        z, rate_sd = rng.normal(size=15), 0.3
+        truth = a + w * (b - a)
+        truth[6:9] = a[6:9] + w * ((b[6:9] - a[6:9] + math.pi) % (2 * math.pi) - math.pi)
+        want = np.empty(12)
+        want[0:3] = rot @ truth[0:3] + shift + bias + glitch + z[0:3] * pos_sd
+        want[3:6] = rot @ truth[3:6] + z[6:9] * vel_sd
+        want[6:9] = truth[6:9] + att_sd * z[9:12]
+        want[8] = (want[8] + math.pi) % (2 * math.pi) - math.pi
+        want[9:12] = truth[9:12] + rate_sd * z[12:15]
+        got = np.empty(12)
+        _measure_into(a, b, w, rot, shift, bias, glitch, z, pos_sd, vel_sd, att_sd, rate_sd, got)
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
 def test_clocks_boot_apart_and_system_time_maps_to_true_time():
     """Each board counts from its own boot (uniform in the stated range),
     drifts, and SYSTEM_TIME's Unix time at its boot stamp is the true time
