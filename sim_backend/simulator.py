@@ -121,6 +121,7 @@ class Simulator:
         self.wall_start = time.monotonic()
         self.wall_flying = 0.0  # wall seconds spent after the start gate opened
         self._pace_origin: float | None = None  # paced lockstep (speedup): wall time of step 0
+        self._log_pending = False  # a step flown whose states are not in the state log yet
 
     @property
     def t(self) -> float:
@@ -154,18 +155,29 @@ class Simulator:
 
     # ------------------------------------------------------------ stepping
 
-    def _physics(self) -> None:
-        world = self.world
-        world.step(None, self.dt)  # the commands reached the world as they arrived
-        if self.log is not None:
+    def _physics(self, defer_log: bool = False) -> None:
+        """One step of the world; its states go to the state log now, or
+        with ``defer_log`` once the next telemetry is out (``_write_log``):
+        in lockstep every companion waits for that telemetry, and the log's
+        record is the same either way (nothing changes the world between)."""
+        self.world.step(None, self.dt)  # the commands reached the world as they arrived
+        self._log_pending = True
+        if not defer_log:
+            self._write_log()
+
+    def _write_log(self) -> None:
+        if self.log is not None and self._log_pending:
+            world = self.world
             states = world.states
             self.log.write(world.t, [(states[i], ap.applied) for i, ap in enumerate(world.autopilots)])
+        self._log_pending = False
 
     def _lockstep_step(self) -> None:
         t_us = round(self.t * 1e6)
         clock = None if self._gate_open else time.monotonic() - self.wall_start
         for v in self.vehicles:
             v.telemetry(self.t, clock)
+        self._write_log()  # the last step's record, while the companions solve this one
         start = time.monotonic()
         repeat_every = max(self.options.lockstep_timeout_s, REPEAT_MIN_S)
         next_repeat = start + repeat_every
@@ -226,7 +238,7 @@ class Simulator:
                 return  # the first step's telemetry goes out on the simulated clock
             self._pump(self.dt)  # hold t = 0: telemetry keeps flowing at ~the control rate
             return
-        self._physics()
+        self._physics(defer_log=True)
         if self.options.speedup is not None:
             self._pace()
 
@@ -289,6 +301,7 @@ class Simulator:
                 if self.log is not None and self.step_index % 100 == 0:
                     self.log.flush()
         finally:
+            self._write_log()  # the last step's record: no telemetry follows it
             if self.log is not None:
                 self.log.flush()
         return self.summary()
