@@ -461,6 +461,7 @@ class Campaign:
         )
         bar = CampaignProgress(len(self.seeds), done_before, self.jobs) if self.progress else None
         stopped = False
+        started, t0 = time.time(), time.monotonic()
         if todo:
             # Every flight's scenario is checked here, before any flies.
             for s in todo[:1]:
@@ -475,6 +476,9 @@ class Campaign:
                 self._stop_all()
         if bar is not None:
             bar.close()
+        flown = len(rows) - done_before
+        if flown > 0:
+            self._record_session(started, time.monotonic() - t0, flown)
         self.write_reports(rows)
         if stopped:
             self.say(f"stopped; {len(rows)} of {len(self.seeds)} flights have rows; the same command goes on")
@@ -599,10 +603,39 @@ class Campaign:
 
     # -------------------------------------------------- reports
 
+    @property
+    def sessions_path(self) -> Path:
+        return self.out / "sessions.jsonl"
+
+    def _record_session(self, started_unix_s: float, wall_s: float, flights: int) -> None:
+        """One line per run of the command that flew something: when, how
+        many flights, how they ran and the wall time (a resumed campaign's
+        wall time is the sum of its sessions')."""
+        where = self.scheduler or f"{self.jobs} at a time"
+        entry = {"started_unix_s": started_unix_s, "flights": flights, "ran": where, "wall_s": wall_s}
+        with self.sessions_path.open("a") as f:
+            f.write(json.dumps(entry) + "\n")
+        self.say(f"{flights} flights in {wall_s:.0f} s wall ({wall_s / flights:.1f} s a flight, {where})")
+
+    def read_sessions(self) -> list[dict]:
+        if not self.sessions_path.exists():
+            return []
+        out = []
+        for line in self.sessions_path.read_text().splitlines():
+            with contextlib.suppress(ValueError):
+                entry = json.loads(line)
+                if isinstance(entry, dict) and isinstance(entry.get("wall_s"), int | float):
+                    out.append(entry)
+        return out
+
     def write_reports(self, rows: dict[int, dict]) -> list[Path]:
         ordered = [rows[s] for s in sorted(rows)]
         paths = [write_csv(self.out / "rows.csv", ordered)]
         stats = distribution(ordered)
+        sessions = self.read_sessions()
+        if sessions:
+            stats["wall_s"] = sum(e["wall_s"] for e in sessions)
+            stats["sessions"] = len(sessions)
         table = format_table(stats, self.scenario.name)
         (self.out / "summary.txt").write_text(table + "\n")
         (self.out / "summary.md").write_text(markdown_table(stats) + "\n")
@@ -747,7 +780,14 @@ def format_table(stats: dict, name: str) -> str:
     lines.append(f"{'':{width}} " + " ".join(f"{c:>8}" for c in STAT_COLUMNS))
     for key, heading, fmt in table:
         lines.append(f"{heading:{width}} " + " ".join(f"{c:>8}" for c in _cells(stats, key, fmt)))
+    if "wall_s" in stats:
+        lines.append(_wall_line(stats))
     return "\n".join(lines)
+
+
+def _wall_line(stats: dict) -> str:
+    s = stats["wall_s"]
+    return f"campaign wall time {s:.0f} s ({s / 60:.1f} min) in {stats['sessions']} session(s)"
 
 
 def markdown_table(stats: dict) -> str:
@@ -762,6 +802,8 @@ def markdown_table(stats: dict) -> str:
         f"{stats['flights']} flights, {stats['ok']} ended well, {stats['failed']} failed; "
         f"{stats['with_holds']} with holds; {stats['below_min_separation']} closer than the minimum separation."
     )
+    if "wall_s" in stats:
+        lines.append(_wall_line(stats) + ".")
     return "\n".join(lines)
 
 

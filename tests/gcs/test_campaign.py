@@ -187,6 +187,10 @@ def test_two_flights_side_by_side_then_resume_flies_nothing(tmp_path):
     assert stats["quantities"]["rms_m"]["max"] == max(r["rms_m"] for r in rows)
     assert stats["quantities"]["rms_m.2"]["median"] == pytest.approx(np.median([r["rms_m"] for r in rows]), rel=1e-12)
     assert "RMS error after settling" in res.stdout
+    # Its wall time: one session of two flights, in the table too.
+    (session,) = [json.loads(line) for line in (out / "sessions.jsonl").read_text().splitlines()]
+    assert session["flights"] == 2 and session["ran"] == "2 at a time" and session["wall_s"] > 0
+    assert stats["wall_s"] == session["wall_s"] and "campaign wall time" in res.stdout
     # A flight's folder flies again on its own: its scenario is complete.
     flown = load_scenario(out / "flights" / "seed-1" / "scenario.yaml")
     assert flown.seed == 1
@@ -197,6 +201,7 @@ def test_two_flights_side_by_side_then_resume_flies_nothing(tmp_path):
     res = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stdout + res.stderr
     assert "2 already flown, 0 to fly" in res.stdout
+    assert len((out / "sessions.jsonl").read_text().splitlines()) == 1  # a session that flew nothing adds none
     assert "1 unreadable line(s) dropped" in res.stdout
     assert (out / "rows.jsonl").read_text() == "".join(
         json.dumps(r) + "\n" for r in sorted(_rows_from(before), key=lambda r: r["seed"])
