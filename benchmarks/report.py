@@ -1,7 +1,8 @@
 """Regenerate docs/benchmarks.md from the benchmarks themselves.
 
     python benchmarks/report.py                 # every benchmark (about 15 minutes on 2 cores)
-    python benchmarks/report.py --skip acados   # without the acados comparison (its extra is not installed)
+    python benchmarks/report.py --skip acados   # the acados comparison kept as it is (its extra is not installed)
+    python benchmarks/report.py --campaign campaigns/paper100   # the campaign section from a flown campaign
 
 Each section runs the documented command in a subprocess, as a user would,
 and pastes its output under a line that says when and on what machine it
@@ -147,6 +148,17 @@ SECTIONS = {
         "and its share of the process's busy time. With `--profile-before DIR` (a checkout of an older "
         "commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code follows.",
     ),
+    "campaign": (
+        "A 100-seed campaign of the paper's scenario (`heliform-gcs campaign`)",
+        "heliform-gcs campaign configs/paper_triangle6.yaml --seeds 1-100 --jobs 2 --out campaigns/paper100",
+        "One hundred seeded flights of the default scenario, two at a time on this machine, each the whole 100 s "
+        "lockstep flight of six helicopters as separate processes over UDP. Each seed draws the followers' "
+        "parameter uncertainty, the turbulence and the start offsets within the scenario's `campaign:` bounds "
+        "(docs/campaigns.md); the gust is the same in every flight. The table is the campaign's own "
+        "`summary.txt`, over the flights that ended well, with its wall time on the last line; the figure is "
+        "its `distributions.png`. `python benchmarks/report.py --campaign DIR` takes both from a flown "
+        "campaign's folder (flying one takes most of an hour here); without it this section is kept as it was.",
+    ),
     "acados": (
         "The same OCP solved by acados (`python -m benchmarks.acados.compare`)",
         "python -m benchmarks.acados.compare --quick",
@@ -168,19 +180,61 @@ of the same table.
 """
 
 
+CAMPAIGN_FIGURE = DOC.parent / "campaign_paper100.png"
+
+
+def campaign_section(folder: Path) -> tuple[str, str]:
+    """(the table, the stamp) of a flown campaign's folder; its figure is
+    copied beside this document."""
+    import shutil
+
+    table = (folder / "summary.txt").read_text().rstrip()
+    sessions = [json.loads(line) for line in (folder / "sessions.jsonl").read_text().splitlines() if line.strip()]
+    first = min(e["started_unix_s"] for e in sessions)
+    when = dt.datetime.fromtimestamp(first, dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    ran = ", ".join(sorted({e["ran"] for e in sessions}))
+    shutil.copyfile(folder / "distributions.png", CAMPAIGN_FIGURE)
+    wall = sum(e["wall_s"] for e in sessions)
+    stamp_text = f"*Flown from {when} ({ran}) on {machine()}; {wall:.0f} s wall.*"
+    return f"{table}", stamp_text
+
+
+def old_sections(path: Path) -> dict[str, str]:
+    """The sections of the document as it is, by title: a section left out
+    of this run (``--skip``, or the campaign without ``--campaign``) is kept."""
+    if not path.exists():
+        return {}
+    out = {}
+    for part in re.split(r"^## ", path.read_text(), flags=re.M)[1:]:
+        title = part.split("\n", 1)[0].strip()
+        out[title] = "## " + part.rstrip() + "\n"
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python benchmarks/report.py", description=__doc__.splitlines()[0])
     ap.add_argument("--skip", action="append", default=[], choices=sorted(SECTIONS), help="leave a section out")
     ap.add_argument("--profile-before", metavar="DIR", help="also profile the checkout in DIR (before-and-after)")
     ap.add_argument("--out", default=str(DOC), help=f"the document to write (default {DOC.relative_to(ROOT)})")
+    ap.add_argument("--campaign", metavar="DIR", help="a flown campaign's folder for the campaign section")
     args = ap.parse_args(argv)
     parts = [HEADER]
+    kept = old_sections(Path(args.out))
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for key, (title, cmd, prose) in SECTIONS.items():
-            if key in args.skip:
+            if key in args.skip or (key == "campaign" and not args.campaign):
+                if title in kept:
+                    parts.append(kept[title])
                 continue
             print(f"running: {title}", file=sys.stderr)
+            if key == "campaign":
+                out, when = campaign_section(Path(args.campaign))
+                figure = f"![The distributions over the campaign's flights]({CAMPAIGN_FIGURE.name})"
+                parts.append(
+                    f"## {title}\n\n```sh\n{cmd}\n```\n\n{prose}\n\n{when}\n\n```text\n{out}\n```\n\n{figure}\n"
+                )
+                continue
             out, wall = default_flight(work) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
