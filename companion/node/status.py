@@ -81,7 +81,10 @@ def formation_error_m(role: Role | None, e: np.ndarray) -> float:
 
 def status_frames(codec: Codec, s: Status) -> bytes:
     """The report as one datagram of MAVLink frames."""
-    ms = round(s.t * 1000) & 0xFFFFFFFF
+    # time_boot_ms is unsigned: in a real fleet the first states, sampled
+    # before the group clock's t = 0 by the link's and estimator's delay, are
+    # stamped a few ms below it, and wrapped they would sort after the flight.
+    ms = max(round(s.t * 1000), 0) & 0xFFFFFFFF
     st, e, d, ages = s.stats, s.error, s.desired, s.ages_s
     floats = {
         "ferr_m": formation_error_m(s.role, e),

@@ -48,3 +48,11 @@ def test_frames_decode_to_every_status_name():
     assert all(m.time_boot_ms == 1250 for m in msgs)
     assert names["cstate"].value == FLYING and names["lead1"].value == 3 and names["misses"].value == 2
     assert names["role"].value == L_ALPHA and math.isclose(names["age1_ms"].value, 10.0, rel_tol=1e-6)
+
+
+def test_a_report_stamped_before_t0_is_stamped_at_0_not_wrapped():
+    # A real fleet's first states can be a few ms before the group clock's
+    # t = 0; time_boot_ms is unsigned, and -3 ms wrapped is 49.7 days.
+    s = Status(-0.003, 0, None, np.full(4, math.nan), np.full(4, math.nan), None)
+    msgs = Codec(255, 190).decode(status_frames(Codec(2, COMPANION_COMPID), s))
+    assert msgs and all(m.time_boot_ms == 0 for m in msgs)
