@@ -29,7 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
 
 
-def machine() -> str:
+def machine(load: bool = True) -> str:
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -44,10 +44,11 @@ def machine() -> str:
         nb = f"numba {numba.__version__}"
     except ImportError:
         nb = "no numba"
-    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (
-        f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {nb}, load average {load:.1f} at the start"
-    )
+    text = f"{cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, {nb}"
+    if load:
+        avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+        text += f", load average {avg:.1f} at the start"
+    return text
 
 
 def run(cmd: str, cwd: Path) -> tuple[str, float]:
@@ -131,14 +132,17 @@ SECTIONS = {
         "python benchmarks/flight_scaling.py --sizes 6,12,24,48 --duration 10",
         "Whole lockstep flights through `heliform-gcs fly` (simulator, one companion process per helicopter, "
         "the ground station) of generated meshes, 10 simulated seconds each: wall time, simulated-to-wall "
-        "ratio and CPU seconds per helicopter per simulated second (start-up included).",
+        "ratio and CPU seconds per helicopter per simulated second (start-up included). The targets they are held "
+        "against: 48 helicopters at 1x real time or faster, and 20 ms of CPU per helicopter per simulated second "
+        "(its share of the simulator included).",
     ),
     "flight": (
         "The default flight (`heliform-gcs fly`)",
         None,
         "The README's main job three times on a warm cache: the paper's six helicopters, 100 s in lockstep. "
         '"command-to-summary" is the wall time of the whole command; "flying" the part from the start gate '
-        "to the last step.",
+        "to the last step. The targets: flying at 10x real time or faster (10 s), and 15 s from the command to "
+        "the summary.",
     ),
     "profile": (
         "Where a step goes, per process (`python benchmarks/step_profile.py`)",
@@ -146,7 +150,13 @@ SECTIONS = {
         "The default flight for 20 simulated seconds with the sampling profiler py-spy (the `profile` extra) "
         "attached to every process once it flies: per process kind, µs per simulated step in each category "
         "and its share of the process's busy time. With `--profile-before DIR` (a checkout of an older "
-        "commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code follows.",
+        "commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code follows. "
+        "Every process waits for most of each step: the lockstep chain runs the simulator's step (its world "
+        "and its sends) while every companion waits for its state, then the six companions share the two "
+        "cores. A companion's busy time is mostly its controller step (the update, the leaders' forecast, "
+        "the plan it shares), its sends (a socket call that wakes the receiver is charged to the sender) "
+        "and its decoding; the simulator's is its sends and its world (the plants and each autopilot's "
+        "sensors).",
     ),
     "campaign": (
         "A 100-seed campaign of the paper's scenario (`heliform-gcs campaign`)",
@@ -195,7 +205,7 @@ def campaign_section(folder: Path) -> tuple[str, str]:
     ran = ", ".join(sorted({e["ran"] for e in sessions}))
     shutil.copyfile(folder / "distributions.png", CAMPAIGN_FIGURE)
     wall = sum(e["wall_s"] for e in sessions)
-    stamp_text = f"*Flown from {when} ({ran}) on {machine()}; {wall:.0f} s wall.*"
+    stamp_text = f"*Flown from {when} ({ran}) on {machine(load=False)}; {wall:.0f} s wall.*"
     return f"{table}", stamp_text
 
 
@@ -238,7 +248,10 @@ def main(argv: list[str] | None = None) -> int:
             out, wall = default_flight(work) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
-                out = f"after (this tree):\n{out}\n\nbefore ({args.profile_before}):\n{old}"
+                sha = subprocess.run(
+                    ["git", "-C", args.profile_before, "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+                ).stdout.strip()
+                out = f"after (this tree):\n{out}\n\nbefore ({args.profile_before}, commit {sha or 'unknown'}):\n{old}"
                 wall += old_wall
             shown = cmd or "heliform-gcs fly   # three times"
             parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{stamp(wall)}\n\n```text\n{out}\n```\n")
