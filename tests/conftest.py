@@ -3,6 +3,14 @@
 from __future__ import annotations
 
 import os
+import signal
+
+# A suite started in the background (``nohup python -m pytest &``) inherits
+# SIGINT ignored, and so would every process it starts: the tests that stop
+# a flight with Ctrl-C need it delivered as in a terminal. A handler (not an
+# ignore) is reset to the default in the children.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # OpenBLAS busy-waits on its own threads after every call; on a 2-core
 # machine that steals the core the tests run on.
