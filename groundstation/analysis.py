@@ -53,22 +53,16 @@ def _whole_records(data: bytes) -> list | None:
     """The records of a tlog of whole, valid records; None at the first
     that is not one (a final record cut short by a killed writer is left
     out, as pymavlink's reader leaves it)."""
-    from companion.mav.codec import Codec
+    from companion.mav.codec import Codec, frame_end
 
     codec = Codec(255, 190)
     out = []
     pos, n = 0, len(data)
     while pos + 9 <= n:
-        magic = data[pos + 8]
-        if magic == 0xFD:
-            if pos + 11 > n:
-                break
-            end = pos + 8 + data[pos + 9] + 12 + (13 if data[pos + 10] & 1 else 0)
-        elif magic == 0xFE:
-            end = pos + 8 + data[pos + 9] + 8
-        else:
+        if data[pos + 8] not in (0xFD, 0xFE):
             return None
-        if end > n:
+        end = frame_end(data, pos + 8)
+        if end is None or end > n:
             break
         m = codec.decode_frame(data[pos + 8 : end])
         if m is None:

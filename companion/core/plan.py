@@ -207,12 +207,21 @@ def blend_plan(prev: Plan | None, new: Plan | None, time_constant_s: float, max_
     if new is None or prev is None or time_constant_s <= 0.0:
         return new
     dt = new.t_s - prev.t_s
-    if not 0.0 < dt <= max_gap_s:
+    w = _blend_weight(dt, time_constant_s, max_gap_s)
+    if w is None:
         return new
-    w = 1.0 - math.exp(-dt / time_constant_s)
     points = np.empty((N_POINTS, 4))
     _blend_into(prev.coeffs, prev.duration_s, dt, new.points, new.duration_s, _fit_matrix(BLEND_SAMPLES), w, points)
     return Plan.checked(new.t_s, new.duration_s, points)
+
+
+def _blend_weight(dt: float, time_constant_s: float, max_gap_s: float) -> float | None:
+    """The new plan's weight in a blend with one ``dt`` older (first order,
+    ``time_constant_s``); None when there is nothing to blend: smoothing
+    off, or the older plan not older, or more than ``max_gap_s`` older."""
+    if time_constant_s <= 0.0 or not 0.0 < dt <= max_gap_s:
+        return None
+    return 1.0 - math.exp(-dt / time_constant_s)
 
 
 # blend_plan samples the older plan at this many points over the new span
@@ -267,8 +276,8 @@ def shared_plan(
     if not duration >= MIN_DURATION_S:
         return None
     dt = t_s - prev.t_s if prev is not None else 0.0
-    blend = prev is not None and time_constant_s > 0.0 and 0.0 < dt <= max_gap_s
-    w = 1.0 - math.exp(-dt / time_constant_s) if blend else 1.0
+    weight = _blend_weight(dt, time_constant_s, max_gap_s) if prev is not None else None
+    blend, w = weight is not None, weight if weight is not None else 1.0
     prev_c = prev.coeffs if blend else _TO_POWER
     prev_T = prev.duration_s if blend else 1.0
     points = np.empty((N_POINTS, 4))

@@ -47,6 +47,23 @@ def _crc(data: bytes) -> int:
     return x25crc(data).crc
 
 
+def frame_end(data: bytes, pos: int) -> int | None:
+    """Where the MAVLink frame starting at ``pos`` ends, by its length
+    fields (the signature counted); None if no frame starts there or its
+    header is cut short. The end may lie beyond ``data``."""
+    n = len(data)
+    magic = data[pos]
+    if magic == 0xFD:
+        if pos + 3 > n:
+            return None
+        return pos + data[pos + 1] + 12 + (13 if data[pos + 2] & 1 else 0)
+    if magic == 0xFE:
+        if pos + 2 > n:
+            return None
+        return pos + data[pos + 1] + 8
+    return None
+
+
 def split_frames(data: bytes) -> list[tuple[int, int]] | None:
     """[(start, end)] of the MAVLink frames that tile ``data`` exactly, by
     their length fields; None if they do not (then the stream parser decides)."""
@@ -54,18 +71,8 @@ def split_frames(data: bytes) -> list[tuple[int, int]] | None:
     pos = 0
     out = []
     while pos < n:
-        magic = data[pos]
-        if magic == 0xFD:
-            if pos + 3 > n:
-                return None
-            end = pos + data[pos + 1] + 12 + (13 if data[pos + 2] & 1 else 0)
-        elif magic == 0xFE:
-            if pos + 2 > n:
-                return None
-            end = pos + data[pos + 1] + 8
-        else:
-            return None
-        if end > n:
+        end = frame_end(data, pos)
+        if end is None or end > n:
             return None
         out.append((pos, end))
         pos = end
