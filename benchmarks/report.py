@@ -115,7 +115,8 @@ SECTIONS = {
         "C/GMRES flies alone for its own times, then again with the Newton baselines solving the same problem "
         "at the same states in the same period (their times, and the ratios). Medians and p99 are over the "
         "flight after the first update; kernel compilation or loading is timed before and excluded. The row "
-        "marked `*` is the shipped default (k_max = 3, N_t = 20). `Eq.30/31` is the paper's FLOP formula as "
+        "marked `*` is the shipped default (its k_max and N_t, the default scenario's controller). "
+        "`Eq.30/31` is the paper's FLOP formula as "
         "printed and `Table I` the paper's table: they disagree by about 3.5x, and Table I's numbers fit "
         'roughly (3994 + 60 k_max) N_t + const. The paper\'s "14.5 times" is a ratio of iteration counts '
         "(29 Newton iterations against k_max = 2), not of times; a warm-started, preconditioned Newton needs "

@@ -296,7 +296,7 @@ def run(
     settle_s: float = 10.0,
     block: int = 10,
     configs: list | None = None,
-    heliform_k_max: tuple[int, ...] = (3, 2),
+    heliform_k_max: tuple[int, ...] | None = None,
     api_lane: bool = True,
     dt: float = 0.01,
     build_dir: Path | None = None,
@@ -321,7 +321,8 @@ def run(
     if configs is None:
         configs = solver_grid(available, base.horizon_steps)
     lanes: list[Lane] = []
-    for k in heliform_k_max:
+    # The shipped default and one iteration fewer, unless told.
+    for k in heliform_k_max or (base.k_max, base.k_max - 1):
         cfg = replace(base, k_max=k)
         ctl = make_controller(params, cfg, sid, desired, sep)
         name = f"heliform C/GMRES k_max={k}" + (" (default)" if k == base.k_max else "")

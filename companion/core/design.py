@@ -34,7 +34,7 @@ class ControllerConfig:
 
     horizon_steps: int = 20  # N_t
     horizon_dt_s: float = 0.05  # dtau: horizon T = 1 s, independent of the control period
-    k_max: int = 3  # GMRES iterations per update
+    k_max: int = 4  # GMRES iterations per update
     warm_start: float = 0.5  # GMRES starts from this fraction of the last dU
     zeta: float = 100.0  # Eq. (28) [1/s]; 1/dt at 100 Hz
     fd_step: float = 1e-8  # h of the forward differences
@@ -42,7 +42,7 @@ class ControllerConfig:
     q_position: float = 10.0  # per m^2 s of formation error (angles scaled to metres)
     q_yaw: float = 10.0  # per rad^2 s of heading error
     r_input: tuple[float, float, float, float] = (300.0, 300.0, 1.0, 30.0)  # M_phi, M_theta, T_M, T_T
-    terminal_scale: float = 0.1  # P = terminal_scale * Q
+    terminal_scale: float = 1.0  # P = terminal_scale * Q
     terminal_state_scale: float = 1.0  # terminal multiple of the state regularization
     w_velocity: float = 1.0  # relative velocity to the leaders [per (m/s)^2 s]
     w_attitude: float = 1.0  # roll/pitch about trim [per rad^2 s]
@@ -66,6 +66,10 @@ class ControllerConfig:
     horizon_share_every: int = 1  # a plan goes out with every k-th state (bandwidth: docs/protocol.md)
     horizon_max_age_s: float = 0.1  # an older plan is stale: constant velocity instead
     horizon_smoothing_s: float = 0.01  # the shared plan low-passed in time (core/plan.py blend_plan); 0: off
+    # How far into a leader's plan its forecast follows it [s]: the plan's last
+    # part lags (its inputs relax toward trim where the horizon ends), so
+    # beyond this the forecast flies on from there as a steady turn.
+    horizon_trust_s: float = 0.8
     # With horizon forecasts: the velocity reference of the state regularization
     # is the slot's (the leaders' frame turning at their planned yaw rate).
     slot_velocity: bool = True
@@ -77,6 +81,7 @@ class ControllerConfig:
             )
         positive = (
             "horizon_max_age_s",
+            "horizon_trust_s",
             "horizon_dt_s",
             "zeta",
             "q_position",

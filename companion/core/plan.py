@@ -331,11 +331,37 @@ def _curve_at(c, T, tau, val, rate, acc):
 
 
 @njit
-def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates):
+def _turn_on(c, T, trust, tau, val, rate, acc):
+    """[p (3), yaw] at ``tau`` > ``trust`` (s after the plan's start): the
+    plan as it is at ``trust``, flown on as a steady turn -- the horizontal
+    velocity turning at the plan's yaw rate there, the vertical one and the
+    speed held."""
+    _curve_at(c, T, trust, val, rate, acc)
+    dt = tau - trust
+    w = rate[3]
+    th = w * dt
+    if abs(th) < 1e-6:  # the limits of sin(th)/w and (1 - cos(th))/w
+        s_w, c_w = dt, 0.5 * w * dt * dt
+    else:
+        s_w, c_w = math.sin(th) / w, (1.0 - math.cos(th)) / w
+    vn, ve = rate[0], rate[1]
+    val[0] += s_w * vn - c_w * ve
+    val[1] += c_w * vn + s_w * ve
+    val[2] += dt * rate[2]
+    val[3] += th
+    ct, st = math.cos(th), math.sin(th)
+    rate[0], rate[1] = ct * vn - st * ve, st * vn + ct * ve
+    acc[0], acc[1], acc[2] = -w * rate[1], w * rate[0], 0.0
+    acc[3] = 0.0
+
+
+@njit
+def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates, trust):
     """The kernel of ``plan_forecast_into``: times relative to the plan's start."""
     val = np.empty(4)
     rate = np.empty(4)
     acc = np.empty(4)
+    trust = min(trust, T)
     _curve_at(c, T, tau_state, val, rate, acc)
     d_pos = np.empty(3)
     d_vel = np.empty(3)
@@ -347,7 +373,10 @@ def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates):
     for i in range(nodes.shape[0]):
         tau = tau0 + i * dtau
         lead = tau - tau_state  # time after the measured state
-        _curve_at(c, T, tau, val, rate, acc)
+        if tau > trust:
+            _turn_on(c, T, trust, tau, val, rate, acc)
+        else:
+            _curve_at(c, T, tau, val, rate, acc)
         for k in range(NX):
             nodes[i, k] = state[k]
             rates[i, k] = 0.0
@@ -361,22 +390,39 @@ def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates):
 
 
 def plan_forecast_into(
-    plan: Plan, state: np.ndarray, t_state_s: float, t_s: float, dtau: float, nodes: np.ndarray, rates: np.ndarray
+    plan: Plan,
+    state: np.ndarray,
+    t_state_s: float,
+    t_s: float,
+    dtau: float,
+    nodes: np.ndarray,
+    rates: np.ndarray,
+    trust_s: float = math.inf,
 ) -> None:
     """A leader's states (``nodes``) and their rates (``rates``), each
     (N+1, 12), at t_s + i dtau from its ``plan`` and its latest measured
     ``state`` (of time ``t_state_s``): the plan, moved to pass through the
-    measured position, velocity and yaw at ``t_state_s``, the rest held."""
-    plan_nodes_into(plan.coeffs, plan.duration_s, t_state_s - plan.t_s, t_s - plan.t_s, dtau, state, nodes, rates)
+    measured position, velocity and yaw at ``t_state_s``, the rest held.
+    Beyond ``trust_s`` after the plan's start the plan is not followed but
+    flown on from there as a steady turn (``_turn_on``)."""
+    plan_nodes_into(
+        plan.coeffs, plan.duration_s, t_state_s - plan.t_s, t_s - plan.t_s, dtau, state, nodes, rates, trust_s
+    )
 
 
 def plan_forecast(
-    plan: Plan, state: np.ndarray, t_state_s: float, t_s: float, n_steps: int, dtau: float
+    plan: Plan,
+    state: np.ndarray,
+    t_state_s: float,
+    t_s: float,
+    n_steps: int,
+    dtau: float,
+    trust_s: float = math.inf,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(nodes, rates), each (N+1, 12): ``plan_forecast_into`` into new arrays."""
     nodes = np.empty((n_steps + 1, NX))
     rates = np.empty_like(nodes)
-    plan_forecast_into(plan, np.asarray(state, dtype=float), t_state_s, t_s, dtau, nodes, rates)
+    plan_forecast_into(plan, np.asarray(state, dtype=float), t_state_s, t_s, dtau, nodes, rates, trust_s)
     return nodes, rates
 
 

@@ -177,7 +177,9 @@ class ControlStep:
                 # would be anchored on (a state lost, the plan of a newer one).
                 if plan is None or t - plan.t_s > self.config.horizon_max_age_s or plan.t_s > t_state + 1e-9:
                     continue
-                nodes[j], rates[j] = plan_forecast(plan, leaders[s].x, t_state, t_state + ages[j], n_steps, dtau)
+                nodes[j], rates[j] = plan_forecast(
+                    plan, leaders[s].x, t_state, t_state + ages[j], n_steps, dtau, self.config.horizon_trust_s
+                )
                 planned[j] = True
         return LeaderInputs(nodes, rates, tuple(ages), tuple(planned))
 

@@ -157,16 +157,17 @@ def test_both_solvers_find_the_same_l_l_optimum(params):
 
 
 def test_short_closed_loop_comparison_converges_and_lists_every_configuration():
-    result = compare.run("hover", duration_s=6.0, settle_s=5.0, block=10, configs=CONFIGS, heliform_k_max=(3,))
+    k = ControllerConfig().k_max
+    result = compare.run("hover", duration_s=6.0, settle_s=5.0, block=10, configs=CONFIGS, heliform_k_max=(k,))
     rows = {r["name"]: r for r in result["rows"]}
     # Every configuration, plus the first one once more through acados's Python API.
-    expected = {"heliform C/GMRES k_max=3 (default)", f"acados {CONFIGS[0].label} [Python API]"}
+    expected = {f"heliform C/GMRES k_max={k} (default)", f"acados {CONFIGS[0].label} [Python API]"}
     expected |= {f"acados {c.label}" for c in CONFIGS}
     assert set(rows) == expected
     table = compare.format_table(result)
     for name in expected:
         assert name in table
-    hf = rows["heliform C/GMRES k_max=3 (default)"]
+    hf = rows[f"heliform C/GMRES k_max={k} (default)"]
     # Both start 1 m off the slot. After 6 s both are within 2 cm of it (the
     # slot distance falls below 5 cm at about 1.6 s for acados and 2.8 s for
     # C/GMRES, whose horizon grows from zero), and within 2 cm of each other.

@@ -34,7 +34,7 @@ def test_bench_script_prints_json_rows_with_the_shipped_default(tmp_path):
     result = json.loads(out.stdout)
     rows = result["rows"]
     k, n = shipped_cell()
-    assert (k, n) == (3, 20)  # the default scenario flies k_max = 3, N_t = 20 (configs/, ControllerConfig)
+    assert (k, n) == (4, 20)  # the default scenario flies k_max = 4, N_t = 20 (configs/, ControllerConfig)
     cells = {(r["scheme"], r["k_max"], r["n_t"]) for r in rows}
     # scheme x (four Table I cells + the shipped default) x three methods
     assert len(rows) == 2 * 5 * 3

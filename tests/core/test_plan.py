@@ -105,6 +105,50 @@ def test_forecast_is_anchored_on_the_measured_state_and_sees_the_stop():
     np.testing.assert_allclose(rates[:, 3], np.where(tau <= 1.0, -1.5, 0.0), atol=1e-9)
 
 
+def test_beyond_the_trusted_part_the_forecast_flies_on_as_a_steady_turn():
+    # A plan turning right at 0.3 rad/s and 2 m/s (a 6.7 m radius), trusted
+    # for 0.4 s. Up to there the forecast is the plan's (the same kernel
+    # with full trust, 1e-12); beyond, the reference is the steady turn
+    # from the plan's own state at 0.4 s, integrated here by RK4 of
+    # v' = psi_dot e_z x v in 1 ms steps (1e-9 m: RK4's error at this step).
+    taus = 0.05 * np.arange(21)
+    w, v = 0.3, 2.0
+    states = np.zeros((21, NX))
+    states[:, 0] = v / w * np.sin(w * taus)
+    states[:, 1] = v / w * (1.0 - np.cos(w * taus))
+    states[:, 2] = -10.0 - 0.1 * taus
+    states[:, 8] = w * taus
+    plan = fit_plan(0.0, states, 0.05)
+    x = states[0].copy()
+    x[3:6] = (v, 0.0, -0.1)
+    trusted, _ = plan_forecast(plan, x, 0.0, 0.0, 20, 0.05)
+    nodes, rates = plan_forecast(plan, x, 0.0, 0.0, 20, 0.05, trust_s=0.4)
+    early = taus <= 0.4 + 1e-12
+    np.testing.assert_allclose(nodes[early], trusted[early], atol=1e-12)
+    val, rate, _ = plan.sample(np.array([0.0, 0.4]))
+    d_pos, d_vel = x[0:3] - val[0, 0:3], x[3:6] - rate[0, 0:3]  # the anchoring offsets, carried along
+    p, vel, yaw_rate = val[1, 0:3].copy(), rate[1, 0:3].copy(), rate[1, 3]
+
+    def deriv(y):
+        return np.array([y[3], y[4], y[5], -yaw_rate * y[4], yaw_rate * y[3], 0.0])
+
+    y, h, t = np.concatenate([p, vel]), 1e-3, 0.4
+    for i in np.flatnonzero(~early):
+        while t < taus[i] - 1e-12:
+            k1 = deriv(y)
+            k2 = deriv(y + 0.5 * h * k1)
+            k3 = deriv(y + 0.5 * h * k2)
+            k4 = deriv(y + h * k3)
+            y, t = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), t + h
+        np.testing.assert_allclose(nodes[i, 0:3], y[0:3] + d_pos + taus[i] * d_vel, atol=1e-9)
+        np.testing.assert_allclose(nodes[i, 3:6], y[3:6] + d_vel, atol=1e-9)
+        np.testing.assert_allclose(rates[i, 3:5], [-yaw_rate * y[4], yaw_rate * y[3]], atol=1e-9)
+        assert nodes[i, 8] == pytest.approx(val[1, 3] + x[8] - val[0, 3] + yaw_rate * (taus[i] - 0.4), abs=1e-12)
+    # The plan is a turn at 0.3 rad/s to its fit's accuracy, so the steady
+    # turn stays on it: within 1 cm of the arc over the untrusted 0.6 s.
+    assert np.max(np.abs(nodes[:, 0:2] - states[:, 0:2])) < 0.01
+
+
 def test_plan_refuses_what_it_cannot_be():
     with pytest.raises(ValueError, match="control points"):
         Plan(0.0, 1.0, np.zeros((N_POINTS - 1, 4)))

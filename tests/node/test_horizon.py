@@ -102,7 +102,7 @@ def test_a_fresh_plan_is_used_a_stale_one_is_not(params):
     n, dtau = step.controller.ocp.n_steps, step.controller.ocp.dtau
     inputs = step.leader_inputs(5.01, leaders, {1: plan})
     assert inputs.planned == (True,)
-    want, _ = plan_forecast(plan, x, 5.01, 5.01, n, dtau)
+    want, _ = plan_forecast(plan, x, 5.01, 5.01, n, dtau, step.config.horizon_trust_s)
     np.testing.assert_array_equal(inputs.nodes[0], want)
     # The plan brakes: 1 s ahead the forecast is 0.75 m short of constant velocity.
     cv, _ = constant_velocity_forecast(x, n, dtau, 0.0)
