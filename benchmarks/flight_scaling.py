@@ -3,8 +3,9 @@
     python benchmarks/flight_scaling.py [--sizes 6,12,24,48] [--duration 10]
 
 Each size is a generated triangular mesh (rows of 1, 2, 3, ... helicopters,
-4 m apart; the two ends of each row follow the row ahead with l-alpha links,
-the inner ones with l-l links to their two neighbours ahead), flown by
+4 m apart, as ``heliform-gcs formation new --shape triangle`` writes it:
+the first row on l-alpha links to the leader, every other helicopter on
+an l-l link to two of the row ahead), flown by
 ``heliform-gcs fly`` exactly as a user would (one simulator process, one
 companion process per helicopter). Reported: wall time, simulated over wall
 time while flying, and CPU seconds per helicopter per simulated second
@@ -28,42 +29,22 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def mesh(n: int, spacing: float = 4.0) -> tuple[list[dict], dict]:
-    """(vehicles, formation) of a triangular mesh of n helicopters."""
-    rows, k = [], 1
-    while sum(len(r) for r in rows) < n:
-        size = min(len(rows) + 1, n - sum(len(r) for r in rows))
-        rows.append(list(range(k, k + size)))
-        k += size
-    helis: dict = {1: {"role": "leader"}}
+    """(vehicles, formation) of a triangular mesh of n helicopters: the
+    formation ``heliform-gcs formation new --shape triangle`` writes, each
+    helicopter starting 0.3 m behind and left of its slot, every other one
+    of a row 0.2 m higher."""
+    from groundstation.formation import generate_formation
+
+    formation = generate_formation("triangle", n, spacing, min_separation_m=2.0)
+    formation["name"] = f"mesh of {n}"
     h = spacing * math.cos(math.pi / 6)
-    vehicles = []
-    for r, row in enumerate(rows):
-        for j, s in enumerate(row):
-            east = (j - r / 2) * spacing
-            vehicles.append(
-                {"sysid": s, "north_m": -r * h + 0.3, "east_m": east - 0.3, "down_m": -10.0 - 0.2 * (j % 2)}
-            )
-            if r == 0:
-                continue
-            ahead = rows[r - 1]
-            if j == 0:
-                helis[s] = {"scheme": "l-alpha", "leader": ahead[0], "l_m": spacing, "alpha_deg": -150}
-            elif j == len(row) - 1 and j >= len(ahead):
-                helis[s] = {"scheme": "l-alpha", "leader": ahead[-1], "l_m": spacing, "alpha_deg": 150}
-            else:
-                helis[s] = {
-                    "scheme": "l-l",
-                    "leaders": [ahead[j - 1], ahead[j]],
-                    "l1_m": spacing,
-                    "l2_m": spacing,
-                    "beta_deg": 90,
-                }
-    formation = {
-        "schema": "heliform/formation/1",
-        "name": f"mesh of {n}",
-        "min_separation_m": 2.0,
-        "helicopters": helis,
-    }
+    vehicles, r, j = [], 0, 0
+    for s in range(1, n + 1):
+        east = (j - r / 2) * spacing
+        vehicles.append({"sysid": s, "north_m": -r * h + 0.3, "east_m": east - 0.3, "down_m": -10.0 - 0.2 * (j % 2)})
+        j += 1
+        if j > r:
+            r, j = r + 1, 0
     return vehicles, formation
 
 

@@ -135,9 +135,12 @@ def fly(path: Path, out: Path, base_port: int) -> dict:
         text=True,
         timeout=7200,
     )
-    if res.returncode != 0:
+    # A separation breach ends the flight's command with 3 but is a result to
+    # measure (its summary says so), not a failure to run.
+    summary_path = out / "summary.json"
+    if res.returncode not in (0, 3) or not summary_path.exists():
         return {"error": (res.stderr or res.stdout)[-800:]}
-    return json.loads((out / "summary.json").read_text())
+    return json.loads(summary_path.read_text())
 
 
 def rows_after(out: Path, scenario_path: Path, after_s: float) -> list[dict]:
@@ -226,6 +229,7 @@ def shapes(names: list[str], forecasts: list[str], duration: float, folder: Path
                     "rows": rows_after(out, path, SETTLE_S),
                     "closest_m": md.get("distance_m"),
                     "min_separation_m": summary["min_separation_m"],
+                    "breach": bool(summary.get("breach")),
                     "lockstep_misses": summary["lockstep_misses"],
                     "wall_s": summary["wall_s"],
                 }
@@ -244,7 +248,7 @@ def shapes(names: list[str], forecasts: list[str], duration: float, folder: Path
             )
         print(
             f"{r['shape']:8} {r['forecast']:18} closest approach {r['closest_m']:.2f} m "
-            f"(limit {r['min_separation_m']:g} m)"
+            f"(limit {r['min_separation_m']:g} m){' BREACH' if r.get('breach') else ''}"
         )
     return results
 

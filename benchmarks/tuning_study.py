@@ -152,16 +152,11 @@ def horizon(quick: bool) -> list[dict]:
     return rows
 
 
-def robustness(quick: bool) -> list[dict]:
-    """Random starts: offset 0.5-1.5 m in any horizontal direction and
-    -1..1 m vertically, yaw off by up to 40 deg, plant mass and inertia
-    scaled by 0.8-1.2, both schemes; the same draws for every configuration."""
-    from companion.core.dynamics import hover_trim as trim_of
-
-    params = load_heli_params()
-    rng = np.random.default_rng(7)
-    n = 6 if quick else 16
-    draws = [
+def _random_starts(n: int, seed: int = 7) -> list[tuple]:
+    """n draws of (direction, offset 0.5-1.5 m, -1..1 m vertically, yaw off
+    by up to 40 deg, plant mass and inertia scale 0.8-1.2)."""
+    rng = np.random.default_rng(seed)
+    return [
         (
             rng.uniform(0, 2 * math.pi),
             rng.uniform(0.5, 1.5),
@@ -171,20 +166,35 @@ def robustness(quick: bool) -> list[dict]:
         )
         for _ in range(n)
     ]
-    configs = [(2, 0.5, 2.0), (3, 0.5, 2.0), (3, 1.0, 2.0), (3, 0.5, 0.2), (3, 0.5, 0.0)]
+
+
+def _fly_start(params, cfg: ControllerConfig, j: int, draw: tuple) -> tuple[str, float, dict]:
+    """(scheme, plant scale, outcome) of random start ``j`` (even: l-alpha, odd: l-l), 20 s."""
+    from companion.core.dynamics import hover_trim as trim_of
+
+    ang, dist, dz, dyaw, scale = draw
+    scheme = ("l-alpha", "l-l")[j % 2]
+    vehicles = group(params, scheme, scale)
+    x = vehicles[-1].x0
+    slot = np.array([-3.0, 0.0]) if scheme == "l-alpha" else np.array([-1.5 * math.sqrt(3), 1.5])
+    x[:2] = slot + dist * np.array([math.cos(ang), math.sin(ang)])
+    x[2] = trim_of(params).state[2] - ALTITUDE_M + dz
+    x[8] = math.radians(dyaw)
+    return scheme, scale, outcome(scheme, fly(vehicles, 20.0, cfg))
+
+
+def robustness(quick: bool) -> list[dict]:
+    """Random starts (``_random_starts``), both schemes; the same draws for every configuration."""
+    params = load_heli_params()
+    n = 6 if quick else 16
+    draws = _random_starts(n)
+    configs = [(3, 0.5, 2.0), (4, 0.5, 2.0), (4, 1.0, 2.0), (4, 0.5, 0.2), (4, 0.5, 0.0)]
     rows = []
     for k, w, tct in configs:
         cfg = replace(ControllerConfig(), k_max=k, warm_start=w, observer_torque_time_constant_s=tct)
         ok = 0
-        for j, (ang, dist, dz, dyaw, scale) in enumerate(draws):
-            scheme = ("l-alpha", "l-l")[j % 2]
-            vehicles = group(params, scheme, scale)
-            x = vehicles[-1].x0
-            slot = np.array([-3.0, 0.0]) if scheme == "l-alpha" else np.array([-1.5 * math.sqrt(3), 1.5])
-            x[:2] = slot + dist * np.array([math.cos(ang), math.sin(ang)])
-            x[2] = trim_of(params).state[2] - ALTITUDE_M + dz
-            x[8] = math.radians(dyaw)
-            o = outcome(scheme, fly(vehicles, 20.0, cfg))
+        for j, draw in enumerate(draws):
+            scheme, scale, o = _fly_start(params, cfg, j, draw)
             ok += o["converged"]
             rows.append(
                 {"study": "robust", "k_max": k, "warm_start": w, "draw": j, "scheme": scheme, "scale": scale, **o}
@@ -193,11 +203,39 @@ def robustness(quick: bool) -> list[dict]:
     return rows
 
 
+def terminal(quick: bool) -> list[dict]:
+    """The terminal weight P against k_max, on 48 random starts (16 of the
+    robustness study's draws and 32 more): what P = Q costs and what buys it back."""
+    params = load_heli_params()
+    draws = _random_starts(16) + _random_starts(32, seed=8)
+    if quick:
+        draws = draws[:8]
+    rows = []
+    for p, k in itertools.product((0.1, 1.0), (3, 4)):
+        cfg = replace(ControllerConfig(), terminal_scale=p, k_max=k)
+        failed = []
+        for j, draw in enumerate(draws):
+            scheme, scale, o = _fly_start(params, cfg, j, draw)
+            if not o["converged"]:
+                failed.append(f"{j} {scheme}: {fmt(o)}")
+            rows.append(
+                {"study": "terminal", "terminal_scale": p, "k_max": k, "draw": j, "scheme": scheme, "scale": scale, **o}
+            )
+        print(
+            f"P={p:g}Q k_max={k}: {len(draws) - len(failed)}/{len(draws)} converged"
+            + (f"  [{'; '.join(failed)}]" if failed else ""),
+            flush=True,
+        )
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a subset (minutes instead of tens of minutes)")
     ap.add_argument("--json", metavar="FILE", help="also write every row as JSON")
-    ap.add_argument("--study", choices=("paper", "kmax", "precondition", "horizon", "robust", "all"), default="all")
+    ap.add_argument(
+        "--study", choices=("paper", "kmax", "precondition", "horizon", "robust", "terminal", "all"), default="all"
+    )
     args = ap.parse_args()
     rows = []
     studies = {
@@ -206,6 +244,7 @@ def main() -> int:
         "precondition": preconditioner,
         "horizon": horizon,
         "robust": robustness,
+        "terminal": terminal,
     }
     for name, fn in studies.items():
         if args.study in (name, "all"):

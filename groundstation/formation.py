@@ -322,7 +322,13 @@ def _generated_slots(shape: str, n: int, spacing: float) -> tuple[list[np.ndarra
             pts.append(np.array([-depth * c, side * depth * c, 0.0]))
             links.append((last[side],))
             last[side] = k
-    elif shape == "triangle":  # rows of a triangular mesh, outer slots l-alpha, inner ones l-l
+    elif shape == "triangle":
+        # Rows of a triangular mesh. Inner slots hold l-l links to their two
+        # neighbours ahead. The first row's two follow the leader (l-alpha);
+        # every later row's ends hold an l-l link to the end ahead and its
+        # inner neighbour, not an l-alpha link to the end alone: an l-alpha
+        # slot swings with its leader's heading, and down a deep mesh in a
+        # turn those swings add up (docs/string_stability.md measures both).
         h = spacing * math.sqrt(3.0) / 2.0
         index = {(0, 0): 0}
         r = 1
@@ -333,9 +339,10 @@ def _generated_slots(shape: str, n: int, spacing: float) -> tuple[list[np.ndarra
                 index[(r, i)] = len(pts)
                 pts.append(np.array([-r * h, (i - r / 2.0) * spacing, 0.0]))
                 if i == 0:
-                    links.append((index[(r - 1, 0)],))
+                    links.append((index[(r - 1, 0)],) if r < 2 else (index[(r - 1, 0)], index[(r - 1, 1)]))
                 elif i == r:
-                    links.append((index[(r - 1, r - 1)],))
+                    end = index[(r - 1, r - 1)]
+                    links.append((end,) if r < 2 else (end, index[(r - 1, r - 2)]))
                 else:
                     links.append((index[(r - 1, i - 1)], index[(r - 1, i)]))
             r += 1
