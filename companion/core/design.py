@@ -34,7 +34,7 @@ class ControllerConfig:
 
     horizon_steps: int = 20  # N_t
     horizon_dt_s: float = 0.05  # dtau: horizon T = 1 s, independent of the control period
-    k_max: int = 4  # GMRES iterations per update
+    k_max: int = 4  # GMRES iterations per update; P = Q needs 4 (docs/tuning.md)
     warm_start: float = 0.5  # GMRES starts from this fraction of the last dU
     zeta: float = 100.0  # Eq. (28) [1/s]; 1/dt at 100 Hz
     fd_step: float = 1e-8  # h of the forward differences
@@ -42,7 +42,7 @@ class ControllerConfig:
     q_position: float = 10.0  # per m^2 s of formation error (angles scaled to metres)
     q_yaw: float = 10.0  # per rad^2 s of heading error
     r_input: tuple[float, float, float, float] = (300.0, 300.0, 1.0, 30.0)  # M_phi, M_theta, T_M, T_T
-    terminal_scale: float = 1.0  # P = terminal_scale * Q
+    terminal_scale: float = 1.0  # P = terminal_scale * Q; Q keeps a shared plan's tail (docs/tuning.md)
     terminal_state_scale: float = 1.0  # terminal multiple of the state regularization
     w_velocity: float = 1.0  # relative velocity to the leaders [per (m/s)^2 s]
     w_attitude: float = 1.0  # roll/pitch about trim [per rad^2 s]
