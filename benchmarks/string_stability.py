@@ -40,6 +40,7 @@ sys.path.insert(0, str(ROOT))
 from benchmarks.flight_scaling import mesh  # noqa: E402
 from companion.config.scenario import load_scenario  # noqa: E402
 from companion.config.statelog import read_state_log  # noqa: E402
+from groundstation.flight import EXIT_BREACH  # noqa: E402
 from groundstation.formation import formation_of, parse_formation, slot_positions  # noqa: E402
 from groundstation.rows import follower_errors  # noqa: E402
 
@@ -135,10 +136,10 @@ def fly(path: Path, out: Path, base_port: int) -> dict:
         text=True,
         timeout=7200,
     )
-    # A separation breach ends the flight's command with 3 but is a result to
-    # measure (its summary says so), not a failure to run.
+    # A separation breach (EXIT_BREACH) is a flight flown to its end, a result
+    # to measure (its summary says so), not a failure to run.
     summary_path = out / "summary.json"
-    if res.returncode not in (0, 3) or not summary_path.exists():
+    if res.returncode not in (0, EXIT_BREACH) or not summary_path.exists():
         return {"error": (res.stderr or res.stdout)[-800:]}
     return json.loads(summary_path.read_text())
 

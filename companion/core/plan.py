@@ -331,28 +331,24 @@ def _curve_at(c, T, tau, val, rate, acc):
 
 
 @njit
-def _turn_on(c, T, trust, tau, val, rate, acc):
-    """[p (3), yaw] at ``tau`` > ``trust`` (s after the plan's start): the
-    plan as it is at ``trust``, flown on as a steady turn -- the horizontal
-    velocity turning at the plan's yaw rate there, the vertical one and the
-    speed held."""
-    _curve_at(c, T, trust, val, rate, acc)
-    dt = tau - trust
-    w = rate[3]
+def _turn_on(val_t, rate_t, dt, val, rate, acc):
+    """[p (3), yaw] ``dt`` s after the plan's state (``val_t``, ``rate_t``)
+    at its trusted end, flown on as a steady turn: the horizontal velocity
+    turning at the plan's yaw rate there, the vertical one and the speed held."""
+    w = rate_t[3]
     th = w * dt
     if abs(th) < 1e-6:  # the limits of sin(th)/w and (1 - cos(th))/w
         s_w, c_w = dt, 0.5 * w * dt * dt
     else:
         s_w, c_w = math.sin(th) / w, (1.0 - math.cos(th)) / w
-    vn, ve = rate[0], rate[1]
-    val[0] += s_w * vn - c_w * ve
-    val[1] += c_w * vn + s_w * ve
-    val[2] += dt * rate[2]
-    val[3] += th
+    vn, ve = rate_t[0], rate_t[1]
+    val[0] = val_t[0] + s_w * vn - c_w * ve
+    val[1] = val_t[1] + c_w * vn + s_w * ve
+    val[2] = val_t[2] + dt * rate_t[2]
+    val[3] = val_t[3] + th
     ct, st = math.cos(th), math.sin(th)
-    rate[0], rate[1] = ct * vn - st * ve, st * vn + ct * ve
-    acc[0], acc[1], acc[2] = -w * rate[1], w * rate[0], 0.0
-    acc[3] = 0.0
+    rate[0], rate[1], rate[2], rate[3] = ct * vn - st * ve, st * vn + ct * ve, rate_t[2], w
+    acc[0], acc[1], acc[2], acc[3] = -w * rate[1], w * rate[0], 0.0, 0.0
 
 
 @njit
@@ -362,6 +358,9 @@ def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates, trust):
     rate = np.empty(4)
     acc = np.empty(4)
     trust = min(trust, T)
+    val_t = np.empty(4)  # the plan at its trusted end, where the steady turn starts
+    rate_t = np.empty(4)
+    _curve_at(c, T, trust, val_t, rate_t, acc)
     _curve_at(c, T, tau_state, val, rate, acc)
     d_pos = np.empty(3)
     d_vel = np.empty(3)
@@ -374,7 +373,7 @@ def plan_nodes_into(c, T, tau_state, tau0, dtau, state, nodes, rates, trust):
         tau = tau0 + i * dtau
         lead = tau - tau_state  # time after the measured state
         if tau > trust:
-            _turn_on(c, T, trust, tau, val, rate, acc)
+            _turn_on(val_t, rate_t, tau - trust, val, rate, acc)
         else:
             _curve_at(c, T, tau, val, rate, acc)
         for k in range(NX):
