@@ -43,12 +43,19 @@ def controls_to_input(controls, params: HeliParams) -> tuple[np.ndarray, bool]:
 
 
 def input_to_controls(u: np.ndarray, params: HeliParams) -> np.ndarray:
-    """The inverse of ``controls_to_input`` (8 floats, unused ones 0)."""
-    lo, hi = params.limits.lower, params.limits.upper
+    """The inverse of ``controls_to_input`` (8 floats, unused ones 0).
+    Plain floats (each operation as numpy's elementwise one, bit for bit):
+    this runs every step."""
+    lim = params.limits
     out = np.zeros(8)
-    n = (np.asarray(u, dtype=float) - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
-    out[0], out[1], out[2] = n[0], n[1], n[3]
-    out[3] = (u[2] - lo[2]) / (hi[2] - lo[2])
+    for j, k, (lo, hi) in (
+        (0, 0, lim.roll_moment_nm),
+        (1, 1, lim.pitch_moment_nm),
+        (2, 3, lim.tail_thrust_n),
+    ):
+        out[j] = (float(u[k]) - 0.5 * (hi + lo)) / (0.5 * (hi - lo))
+    lo, hi = lim.main_thrust_n
+    out[3] = (float(u[2]) - lo) / (hi - lo)
     return out
 
 

@@ -80,12 +80,25 @@ def split_frames(data: bytes) -> list[tuple[int, int]] | None:
 
 
 def _decode_plan(cls: type) -> tuple:
-    """(class, unpacker, crc_extra, [(start, length)] per constructor argument;
-    length 0: a char field, whose NULs pymavlink strips)."""
+    """(class, unpacker, crc_extra, [(name, start, length, raw name)] per
+    constructor argument (length 0: a char field), and the attributes its
+    ``__init__`` sets to the same values for every message of the class)."""
     lengths = list(cls.lengths)
     starts = [sum(lengths[:k]) for k in range(len(lengths))]
-    fields = [(starts[o], 0 if cls.fieldtypes[k] == "char" else lengths[o]) for k, o in enumerate(cls.orders)]
-    return cls, cls.unpacker, cls.crc_extra, fields
+    fields = [
+        (name, starts[o], 0 if cls.fieldtypes[k] == "char" else lengths[o], f"_{name}_raw")
+        for k, (name, o) in enumerate(zip(cls.fieldnames, cls.orders, strict=True))
+    ]
+    fixed = {
+        "_fieldnames": cls.fieldnames,
+        "_type": cls.msgname,
+        "_signed": False,
+        "_link_id": None,
+        "_instances": None,
+        "_instance_field": cls.instance_field,
+        "_instance_offset": cls.instance_offset,
+    }
+    return cls, cls.unpacker, cls.crc_extra, fields, fixed
 
 
 def _encode_plan(cls: type) -> tuple:
@@ -317,26 +330,39 @@ class Codec:
         """A MAVLink 2 frame of a hot message (the state and actuator
         messages sent at 100 Hz): the same checks and result as pymavlink's
         decoder (a differential test holds them together); None if rejected."""
-        cls, unpacker, crc_extra, fields = plan
+        cls, unpacker, crc_extra, fields, fixed = plan
         plen = frame[1]
         end = 10 + plen
         if len(frame) != end + 2 + (13 if frame[2] & 1 else 0):
             self.counters["malformed"] += 1
             return None
-        if _crc(frame[1:end] + bytes((crc_extra,))) != (frame[end] | frame[end + 1] << 8):
+        crc = frame[end] | frame[end + 1] << 8
+        if _crc(frame[1:end] + bytes((crc_extra,))) != crc:
             self.counters["bad_crc"] += 1
             return None
         payload = frame[10:end]
-        if plen < unpacker.size:
-            payload = payload + bytes(unpacker.size - plen)
-        t = unpacker.unpack(payload[: unpacker.size])
-        # length 1: a scalar; more: an array; 0: a char field, NULs stripped.
-        m = cls(*[t[a] if n == 1 else list(t[a : a + n]) if n else t[a].rstrip(b"\x00") for a, n in fields])
-        msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-        m._header = mavlink2.MAVLink_header(msgid, frame[2], frame[3], plen, frame[4], frame[5], frame[6])
-        m._payload = payload[:plen]
-        m._crc = frame[end] | frame[end + 1] << 8
-        m._msgbuf = bytearray(frame)
+        size = unpacker.size
+        t = unpacker.unpack(payload[:size] if plen >= size else payload + bytes(size - plen))
+        # The message as pymavlink's constructor leaves it, without running
+        # it (half of this decoder's time went there): the attributes its
+        # __init__ sets alike for the class, then the header and the fields.
+        m = object.__new__(cls)
+        d = m.__dict__
+        d.update(fixed)
+        d["_header"] = mavlink2.MAVLink_header(
+            frame[7] | frame[8] << 8 | frame[9] << 16, frame[2], frame[3], plen, frame[4], frame[5], frame[6]
+        )
+        d["_payload"] = payload
+        d["_crc"] = crc
+        d["_msgbuf"] = bytearray(frame)
+        for name, a, n, raw_name in fields:  # length 1: a scalar; more: an array; 0: a char field
+            if n == 1:
+                d[name] = t[a]
+            elif n:
+                d[name] = list(t[a : a + n])
+            else:  # as the constructor keeps it: the bytes (NULs stripped), and the text to the first NUL
+                raw = d[raw_name] = t[a].rstrip(b"\x00")
+                d[name] = raw.split(b"\x00", 1)[0].decode("ascii", errors="replace")
         return m
 
     def _count_reason(self, reason: str) -> None:

@@ -23,8 +23,8 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
 from companion.core.path import VirtualLeader
-from companion.core.plan import Plan, plan_forecast
-from companion.core.prediction import constant_velocity_forecast
+from companion.core.plan import Plan, plan_forecast_into
+from companion.core.prediction import constant_velocity_forecast, forecast_into
 from companion.core.state import NX
 from companion.core.target import FormationTarget
 from companion.mav.protocol import Role
@@ -157,7 +157,7 @@ class ControlStep:
             rates[0, :, 0:3] = nodes[0, :, 3:6]
             rates[0, :, 8] = nodes[0, :, 11]
             return LeaderInputs(nodes, rates, (0.0,))
-        states, ages = [], []
+        datas, ages = [], []
         for s in self.role.leaders:
             d = leaders.get(s)
             if d is None:
@@ -165,22 +165,26 @@ class ControlStep:
             age = t - d.t_us * 1e-6
             if age > self.leader_timeout_s:
                 return None
-            states.append(d.x)
+            datas.append(d)
             ages.append(max(age, 0.0))
-        nodes, rates = constant_velocity_forecast(np.array(states), n_steps, dtau, np.array(ages))
-        planned = [False] * len(states)
-        if plans and self.config.leader_forecast == "horizon":
-            for j, s in enumerate(self.role.leaders):
-                plan = plans.get(s)
-                t_state = leaders[s].t_us * 1e-6
-                # Stale: older than the limit now, or made after the state it
-                # would be anchored on (a state lost, the plan of a newer one).
-                if plan is None or t - plan.t_s > self.config.horizon_max_age_s or plan.t_s > t_state + 1e-9:
-                    continue
-                nodes[j], rates[j] = plan_forecast(
-                    plan, leaders[s].x, t_state, t_state + ages[j], n_steps, dtau, self.config.horizon_trust_s
-                )
-                planned[j] = True
+        nodes = np.empty((len(datas), n_steps + 1, NX))
+        rates = np.empty_like(nodes)
+        planned = [False] * len(datas)
+        horizon = bool(plans) and self.config.leader_forecast == "horizon"
+        for j, (s, d) in enumerate(zip(self.role.leaders, datas, strict=True)):
+            # Each leader is forecast once: by its plan when that is fresh,
+            # else at constant velocity.
+            x = np.ascontiguousarray(d.x, dtype=float)
+            plan = plans.get(s) if horizon else None
+            t_state = d.t_us * 1e-6
+            # Stale: older than the limit now, or made after the state it
+            # would be anchored on (a state lost, the plan of a newer one).
+            if plan is None or t - plan.t_s > self.config.horizon_max_age_s or plan.t_s > t_state + 1e-9:
+                forecast_into(x, ages[j], float(dtau), nodes[j], rates[j])
+                continue
+            trust = self.config.horizon_trust_s
+            plan_forecast_into(plan, x, t_state, t_state + ages[j], dtau, nodes[j], rates[j], trust)
+            planned[j] = True
         return LeaderInputs(nodes, rates, tuple(ages), tuple(planned))
 
     def own_plan(self, t: float, x: np.ndarray) -> Plan | None:

@@ -321,7 +321,7 @@ class VehicleLink:
         else:
             t_us, t = ms * 1000, ms / 1000.0
         x = np.concatenate([pv, att])
-        if not np.all(np.isfinite(x)):
+        if not np.isfinite(x).all():  # np.all() costs several times more on 12 values
             self.counters["rejected_state"] += 1
             return False
         if self.filter is not None:

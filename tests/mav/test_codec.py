@@ -95,8 +95,27 @@ def test_decoder_agrees_with_pymavlink_on_valid_and_mutated_frames(rng):
                         b.get_srcComponent(),
                         b.get_seq(),
                     )
+                    _same_attributes(a, b)
                 checked += 1
     assert checked > 5000
+
+
+def _same_attributes(a, b) -> None:
+    """Every attribute pymavlink's message has, with its value and type
+    (to_dict() turns bytes into text, so it would not see a char field kept
+    as bytes): the fast decoder builds the message without its constructor.
+    ``_payload`` is the exception: pymavlink's parser keeps it with the
+    header's bytes, and nothing reads it."""
+    va, vb = vars(a), vars(b)
+    assert va.keys() - {"_payload"} == vb.keys() - {"_payload"}
+    for k in vb.keys() - {"_payload", "_header"}:
+        x, y = va[k], vb[k]
+        assert type(x) is type(y), k
+        if isinstance(x, float | list) and k != "_fieldnames":
+            assert np.array_equal(x, y, equal_nan=True), k
+        else:
+            assert x == y, k
+    assert vars(va["_header"]) == vars(vb["_header"])
 
 
 def _mutate(data: bytes, rng) -> bytes:
