@@ -66,37 +66,55 @@ def stamp(wall_s: float) -> str:
     return f"*Ran {now} on {machine()}; {wall_s:.0f} s wall.*"
 
 
-def default_flight(work: Path) -> tuple[str, float]:
-    """The README's main job, timed end to end, three times (warm cache)."""
-    rows = []
+def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
+    """The README's main job, timed end to end, three times (warm cache);
+    with ``before`` (another checkout) its flights take turns with that
+    tree's, so that the machine's drift hits both alike."""
+    trees = [("this", ROOT)] + ([("before", Path(before).resolve())] if before else [])
+    rows: dict[str, list] = {name: [] for name, _ in trees}
     t_total = 0.0
     for k in range(3):
-        out_dir = work / f"fly{k}"
-        t0 = time.perf_counter()
-        r = subprocess.run(
-            [sys.executable, "-m", "groundstation.cli", "fly", "--no-progress", "--out", str(out_dir)],
-            cwd=work,
-            capture_output=True,
-            text=True,
-            timeout=3600,
-        )
-        wall = time.perf_counter() - t0
-        t_total += wall
-        if r.returncode:
-            return r.stdout + r.stderr, t_total
-        s = json.loads((out_dir / "summary.json").read_text())
-        cpu = sum(json.loads(p.read_text()).get("cpu_s", 0.0) for p in out_dir.glob("companion*.json"))
-        sitl = json.loads((out_dir / "sitl.json").read_text()).get("cpu_s", float("nan"))
-        rows.append((wall, s["wall_s"], s["simulated_s"], s["sim_to_wall"], cpu, sitl, len(s["events"])))
+        for name, tree in trees:
+            out_dir = work / f"fly-{name}{k}"
+            t0 = time.perf_counter()
+            # cwd: ``python -m`` imports the tree's own code first.
+            r = subprocess.run(
+                [sys.executable, "-m", "groundstation.cli", "fly", "--no-progress", "--out", str(out_dir)],
+                cwd=tree,
+                capture_output=True,
+                text=True,
+                timeout=3600,
+            )
+            wall = time.perf_counter() - t0
+            t_total += wall
+            if r.returncode:
+                return r.stdout + r.stderr, t_total
+            s = json.loads((out_dir / "summary.json").read_text())
+            cpu = sum(json.loads(p.read_text()).get("cpu_s", 0.0) for p in out_dir.glob("companion*.json"))
+            sitl = json.loads((out_dir / "sitl.json").read_text())
+            flying = sitl["flying_wall_s"]
+            row = (wall, wall - flying, flying, s["simulated_s"] / flying, cpu, sitl["cpu_s"], len(s["events"]))
+            rows[name].append(row)
     lines = [
-        "run  command-to-summary s  flying s  simulated s  sim/wall  companions CPU s  simulator CPU s  fault events",
+        "run  tree    command-to-summary s  around s  flying s  sim/wall flying  companions CPU s  simulator CPU s"
+        "  fault events",
     ]
-    for k, (wall, fly_s, sim_s, ratio, cpu, sitl, ev) in enumerate(rows):
+    for k in range(3):
+        for name, _ in trees:
+            wall, around, flying, ratio, cpu, sim_cpu, ev = rows[name][k]
+            lines.append(
+                f"{k + 1:3d}  {name:6s}  {wall:20.1f}  {around:8.1f}  {flying:8.1f}  {ratio:15.2f}  {cpu:16.1f}"
+                f"  {sim_cpu:15.1f}  {ev:12d}"
+            )
+    med = {name: [sorted(r[j] for r in rows[name])[1] for j in range(3)] for name, _ in trees}
+    for name, _ in trees:
+        wall, around, flying = med[name]
         lines.append(
-            f"{k + 1:3d}  {wall:20.1f}  {fly_s:8.1f}  {sim_s:11.1f}  {ratio:8.2f}  {cpu:16.1f}  {sitl:15.1f}  {ev:12d}"
+            f"median ({name}): command-to-summary {wall:.1f} s, around the flight {around:.1f} s, flying {flying:.1f} s"
         )
-    walls = sorted(r[0] for r in rows)
-    lines.append(f"median command-to-summary {walls[1]:.1f} s")
+    if before:
+        (a, b), names = (med["this"], med["before"]), ("command-to-summary", "around the flight", "flying")
+        lines.append("before/this: " + ", ".join(f"{n} {y / x:.2f}x" for n, x, y in zip(names, a, b, strict=True)))
     return "\n".join(lines), t_total
 
 
@@ -141,9 +159,11 @@ SECTIONS = {
         "The default flight (`heliform-gcs fly`)",
         None,
         "The README's main job three times on a warm cache: the paper's six helicopters, 100 s in lockstep. "
-        '"command-to-summary" is the wall time of the whole command; "flying" the part from the start gate '
-        "to the last step. The targets: flying at 10x real time or faster (10 s), and 15 s from the command to "
-        "the summary.",
+        '"command-to-summary" is the wall time of the whole command (its plots included); "flying" the '
+        'simulator\'s, from the start gate to the last step; "around" the rest (starting the processes, '
+        "assigning the roles, the summary and the plots). With `--profile-before DIR` the flights of that "
+        "checkout take turns with this tree's, and the last line gives the ratios of the medians. The "
+        "targets: flying at 10x real time or faster (10 s), and 15 s from the command to the summary.",
     ),
     "profile": (
         "Where a step goes, per process (`python benchmarks/step_profile.py`)",
@@ -225,7 +245,11 @@ def old_sections(path: Path) -> dict[str, str]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python benchmarks/report.py", description=__doc__.splitlines()[0])
     ap.add_argument("--skip", action="append", default=[], choices=sorted(SECTIONS), help="leave a section out")
-    ap.add_argument("--profile-before", metavar="DIR", help="also profile the checkout in DIR (before-and-after)")
+    ap.add_argument(
+        "--profile-before",
+        metavar="DIR",
+        help="also profile, and fly the default flight of, the checkout in DIR (before-and-after)",
+    )
     ap.add_argument("--out", default=str(DOC), help=f"the document to write (default {DOC.relative_to(ROOT)})")
     ap.add_argument("--campaign", metavar="DIR", help="a flown campaign's folder for the campaign section")
     args = ap.parse_args(argv)
@@ -246,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"## {title}\n\n```sh\n{cmd}\n```\n\n{prose}\n\n{when}\n\n```text\n{out}\n```\n\n{figure}\n"
                 )
                 continue
-            out, wall = default_flight(work) if cmd is None else run(cmd, ROOT)
+            out, wall = default_flight(work, args.profile_before) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
                 sha = subprocess.run(
@@ -254,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                 ).stdout.strip()
                 out = f"after (this tree):\n{out}\n\nbefore ({args.profile_before}, commit {sha or 'unknown'}):\n{old}"
                 wall += old_wall
-            shown = cmd or "heliform-gcs fly   # three times"
+            shown = cmd or "heliform-gcs fly   # three times (with --profile-before: turn about with that tree's)"
             parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{stamp(wall)}\n\n```text\n{out}\n```\n")
     text = "\n".join(parts)
     text = re.sub(r"[ \t]+\n", "\n", text)

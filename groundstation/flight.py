@@ -41,6 +41,7 @@ from companion.mav.protocol import (
     role_to_command,
 )
 from companion.mav.signing import Signing, load_signing_key
+from groundstation import launch
 from groundstation.formation import Formation
 
 GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190
@@ -477,6 +478,8 @@ def fly(
         # Once, here, before any child: six companions compiling the same
         # kernels side by side on two cores take minutes, one process a minute.
         prepare_kernels(scenario, say)
+        if launch.can_fork():
+            launch.preload()  # the children start from here, with it all imported and loaded
         preparing = False
         if interrupted:
             raise KeyboardInterrupt
@@ -562,6 +565,7 @@ def _fly(
         "signed": signing is not None,
         "state": "starting",  # then "flying", then "over" ('heliform-gcs status' tells a stale run folder)
         "pids": {"gcs": os.getpid()},  # the flight is over when none of them is alive
+        "command_lines": {},  # each child's command line
     }
     info_path = out_dir / "flight.json"
     info_path.write_text(strict_json(flight_info))
@@ -570,8 +574,10 @@ def _fly(
     def spawn(name: str, args: list[str]) -> None:
         log = (out_dir / f"{name}.log").open("w")
         logs.append(log)
-        procs[name] = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        procs[name] = launch.start(name, args, log, env)
         flight_info["pids"][name] = procs[name].pid
+        # How to start it again by hand (a forked child's /proc cmdline is the ground station's).
+        flight_info["command_lines"][name] = args
 
     def companion(s: int) -> subprocess.Popen:
         return procs[f"companion{s}"]

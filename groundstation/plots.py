@@ -93,7 +93,16 @@ def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:
             continue
         changes = t[1:][np.any(role[1:] != role[:-1], axis=1)]
         followers.append((s, scheme, t, d, d + e, changes))
-    fig, axes = plt.subplots(max(len(followers), 1), 4, figsize=(14, 2.2 * max(len(followers), 1)), squeeze=False)
+    rows = max(len(followers), 1)
+    # One time axis for all (its labels on the last row only), and margins
+    # set in inches instead of by tight_layout: that measured every tick
+    # label of every axis, most of the figure's time (some 20 s for the 188
+    # axes of a mesh of 48).
+    height = 2.2 * rows
+    fig, axes = plt.subplots(rows, 4, figsize=(14, height), squeeze=False, sharex=True)
+    fig.subplots_adjust(
+        left=0.055, right=0.99, wspace=0.3, top=1.0 - 0.55 / height, bottom=0.5 / height, hspace=0.45 / 1.8
+    )
     for row, (s, scheme, t, desired, actual, changes) in enumerate(followers):
         for j in range(4):
             conv = math.degrees if j in ANGLES[scheme] else (lambda v: v)
@@ -107,8 +116,7 @@ def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:
                 ax.set_xlabel("t [s]")
             if row == 0 and j == 0:
                 ax.legend(fontsize=7)
-    fig.suptitle("Formation parameters against their desired values")
-    fig.tight_layout()
+    fig.suptitle("Formation parameters against their desired values", y=1.0 - 0.12 / height, va="top")
     err = out_dir / "errors.png"
     fig.savefig(err, dpi=100)
     plt.close(fig)

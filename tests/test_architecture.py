@@ -45,8 +45,14 @@ ALLOWED = {
     "sim": {"core", "config", "mav", "sim"},
     "gcs": {"core", "config", "mav", "gcs"},
 }
-# The ground station may import the simulator only to launch a SITL flight.
-EXCEPTIONS = {("groundstation/flight.py", "sim")}
+# The ground station may import the simulator only to launch a SITL flight,
+# and the programs' entry points only to start a flight's processes from
+# itself (forked, with the programs already imported).
+EXCEPTIONS = {
+    ("groundstation/flight.py", "sim"),
+    ("groundstation/launch.py", "sim"),
+    ("groundstation/launch.py", "node"),
+}
 THIRD_PARTY = {
     "core": {"numpy", "numba"},
     "config": {"numpy", "yaml"},

@@ -99,11 +99,14 @@ def processes_of(out: Path) -> dict[int, list[str]]:
     return found
 
 
-def pid_of(out: Path, module: str, sysid: int | None = None) -> int:
-    for pid, argv in processes_of(out).items():
-        if module in argv and (sysid is None or argv[argv.index("--sysid") + 1] == str(sysid)):
-            return pid
-    raise LookupError(f"no {module} {sysid} running for {out}")
+def pid_of(out: Path, name: str) -> int:
+    """The pid of a flight's process (``sitl``, ``companionN``), as its
+    ``flight.json`` gives it: its children may be forked from the ground
+    station, whose command line they then show."""
+    pids = json.loads((out / "flight.json").read_text())["pids"]
+    if name not in pids:
+        raise LookupError(f"no {name} in {out}/flight.json")
+    return pids[name]
 
 
 def texts(out: Path) -> list[tuple[float, int, str]]:
@@ -147,14 +150,15 @@ def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
     fly = start_fly(out, chain_scenario(tmp_path), "--realtime")
     try:
         wait_sim(out, 8.0, fly)
-        pid = pid_of(out, "companion.cli", 2)
-        argv = (Path(f"/proc/{pid}/cmdline")).read_bytes().split(b"\0")[:-1]
+        pid = pid_of(out, "companion2")
+        # The command that starts it again, as a user would run it by hand.
+        argv = json.loads((out / "flight.json").read_text())["command_lines"]["companion2"]
         t_kill = time.time()
         os.kill(pid, signal.SIGKILL)
         wait_sim(out, 14.0, fly)
         restart_log = open(tmp_path / "companion2-restart.log", "w")  # noqa: SIM115
         t_restart = time.time()
-        again = subprocess.Popen([a.decode() for a in argv], cwd=tmp_path, stdout=restart_log, stderr=subprocess.STDOUT)
+        again = subprocess.Popen(argv, cwd=tmp_path, stdout=restart_log, stderr=subprocess.STDOUT)
         assert fly.wait(timeout=240) == 0, gcs_log(out)
         assert again.wait(timeout=30) == 0
     finally:
@@ -221,7 +225,7 @@ def test_companions_report_a_dead_simulator_and_stop_commanding(tmp_path):
         wait_sim(out, 5.0, fly)
         info = json.loads((out / "flight.json").read_text())
         ports = [int(a.rsplit(":", 1)[1]) for a in info["vehicles"].values()]
-        sitl = pid_of(out, "sim_backend.cli")
+        sitl = pid_of(out, "sitl")
         os.kill(sitl, signal.SIGKILL)
         t_kill = time.time()
         # Listen where the vehicles were (once the kernel has closed the
