@@ -342,6 +342,7 @@ def _fly(args) -> int:
             base_port=args.base_port,
             gcs_out=gcs_out,
             speedup=args.speedup,
+            while_flying=None if args.no_plots else _prefetch_plots,
         )
     except FlightError as exc:
         print(f"heliform-gcs: {exc}", file=sys.stderr)
@@ -363,6 +364,12 @@ def _fly(args) -> int:
         )
         return EXIT_BREACH
     return status
+
+
+def _prefetch_plots() -> None:
+    from groundstation.plots import prefetch
+
+    prefetch()
 
 
 def _plot(tlog: str, out: str | None, quiet: bool = False) -> int:

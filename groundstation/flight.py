@@ -434,6 +434,7 @@ def fly(
     say: Callable[[str], None] | None = None,
     gcs_out: str | None = GCS_OUT_DEFAULT,
     speedup: float | None = None,
+    while_flying: Callable[[], None] | None = None,
 ) -> dict:
     """Fly and analyse; returns the summary (also written to out_dir).
     With ``signing_key`` (a key file) every process signs and checks.
@@ -447,7 +448,9 @@ def fly(
     ``gcs_out``: where a copy of the flight's telemetry goes (a user's
     ground station; "none" or None: nowhere); the ground station itself
     listens on a port the system picks. ``speedup``: a lockstep flight
-    paced at that many times real time (None: as fast as it goes)."""
+    paced at that many times real time (None: as fast as it goes).
+    ``while_flying`` is called once the roles are assigned and the flight
+    flies (every child started)."""
     say = say or (lambda text: print(f"heliform-gcs: {text}", flush=True))
     from groundstation.planning import plan_schedule
 
@@ -502,6 +505,7 @@ def fly(
             changes,
             forward,
             speedup,
+            while_flying,
         )
     finally:
         signal.signal(signal.SIGINT, old_int)
@@ -528,6 +532,7 @@ def _fly(
     changes: list | None = None,
     forward: tuple[str, int] | None = None,
     speedup: float | None = None,
+    while_flying: Callable[[], None] | None = None,
 ) -> dict:
     from groundstation.planning import timed_roles_document
 
@@ -690,6 +695,8 @@ def _fly(
                 "roles not accepted: " + ", ".join(_refusal(s, r, companion(s), out_dir) for s, r in refused.items())
             )
         _mark(info_path, flight_info, "flying")
+        if while_flying is not None:
+            while_flying()
         bar = Progress(duration) if progress else None
         t_sim, errs = 0.0, {}
         # The flight's time: the companions stamp their status on the group

@@ -22,7 +22,9 @@ Needs matplotlib (the ``plot`` extra).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,21 @@ LABELS = {
     L_L: ("l13 [m]", "l23 [m]", "beta [deg]", "yaw [deg]"),
 }
 ANGLES = {TRACK: (3,), L_ALPHA: (1, 3), L_L: (2, 3)}
+
+
+def prefetch() -> None:
+    """Import matplotlib in a background thread: called while a flight
+    flies (the ground station mostly waits then), it takes the import,
+    about a second, off the time between the flight's end and its plots."""
+
+    def load() -> None:
+        with contextlib.suppress(ImportError):  # render() says what is missing
+            import matplotlib
+
+            matplotlib.use("Agg")
+            import matplotlib.pyplot
+
+    threading.Thread(target=load, name="import matplotlib", daemon=True).start()
 
 
 def render(tlog: str | Path, out_dir: str | Path | None = None) -> list[Path]:

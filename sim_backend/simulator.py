@@ -300,6 +300,8 @@ class Simulator:
                     on_step(self)
                 if self.log is not None and self.step_index % 100 == 0:
                     self.log.flush()
+            for v in self.vehicles:
+                v.power_off()
         finally:
             self._write_log()  # the last step's record: no telemetry follows it
             if self.log is not None:

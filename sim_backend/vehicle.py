@@ -631,6 +631,22 @@ class SimVehicle:
                 except OSError:
                     self.counters["tx_errors"] += 1
 
+    def power_off(self) -> None:
+        """The simulation is over: a last HEARTBEAT with MAV_STATE_POWEROFF
+        ("will shut down now") to every peer and --out endpoint, so that a
+        companion ends its run at once instead of after a second of silence
+        (and a ground station shows the vehicle going, not lost)."""
+        if self.reading is not None and not self.reading.online:
+            return  # rebooting: silent
+        hb = self._build("HEARTBEAT")
+        hb.system_status = mav.MAV_STATE_POWEROFF
+        data = self.codec.encode(hb)
+        for d in list(self.peers) + [a.sockaddr for a in self.outs]:
+            try:
+                self.sock.sendto(data, d)
+            except OSError:
+                self.counters["tx_errors"] += 1
+
     def repeat_state(self) -> None:
         """Lockstep: send this step's state (ATTITUDE + LOCAL_POSITION_NED)
         to every peer again. A datagram lost on the way (the state, or the

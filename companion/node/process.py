@@ -184,6 +184,7 @@ class Companion:
         self._reports = ReportClock(o.status_hz)
         self._timed = list(o.timed_roles)
         self._next_sync = 0.0
+        self.ended: str | None = None  # why run() returned: duration, vehicle powered off, ...
 
     # ------------------------------------------------------------ loop
 
@@ -192,18 +193,27 @@ class Companion:
         self._duration_s = duration_s
         if self.o.initial_role is not None:
             self._take(self.sup.offer(self.sup.validate(self.o.initial_role), self.net.peers))
+        self.ended = "stopped"  # unless the loop ends on its own
         while not self._stop:
             now = time.monotonic()
             if wall_limit_s is not None and now - start > wall_limit_s:
+                self.ended = "wall limit"
                 break
             # The simulator stops at t = duration without sending that state: the
             # last one a companion sees is one period earlier.
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
+                self.ended = "duration"
                 break
             # In a real fleet the last state's stamp falls short of that by the
             # autopilot's estimator latency and its clock's error: near the end,
-            # states that stop coming are the flight's end, not a lost link.
-            if self._ending(duration_s) and not self.vehicle.alive(now, self.o.vehicle_timeout_s):
+            # a vehicle that says it powers off (the simulator's end) ends the
+            # run, and so do states that stop coming (not a lost link then).
+            v = self.vehicle
+            if self._ending(duration_s) and v.powered_off:
+                self.ended = "vehicle powered off"
+                break
+            if self._ending(duration_s) and not v.alive(now, self.o.vehicle_timeout_s):
+                self.ended = "vehicle silent"
                 break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 self.net.plan = self._plan_to_share()
@@ -558,6 +568,7 @@ class Companion:
             "counters": dict(counters),
             "codec": dict(self.codec.counters),
             "clock": self._clock_summary(),
+            "ended": self.ended,
         }
 
     def _clock_summary(self) -> dict | None:

@@ -115,6 +115,7 @@ class VehicleLink:
         self._waiting_ms = -1  # an attitude stamp whose position is waited for
         self.requested = False
         self.reboots = 0
+        self.powered_off = False  # its last HEARTBEAT said MAV_STATE_POWEROFF (a simulation's end)
 
     # ------------------------------------------------------------ in
 
@@ -158,6 +159,7 @@ class VehicleLink:
                     continue  # another component of this system (a camera, a gimbal), not the autopilot
                 self.mode = m.custom_mode
                 self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.powered_off = m.system_status == mav.MAV_STATE_POWEROFF
                 if self.forced_profile is None:
                     self.profile = profile_of(m.autopilot)
                 if not self.requested:

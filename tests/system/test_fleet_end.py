@@ -50,4 +50,5 @@ def test_a_real_fleet_flight_ends_without_a_lost_link(tmp_path):
     for s in (1, 2):
         summary = json.loads((out / f"companion{s}.json").read_text())
         assert summary["state"] != "vehicle link lost", summary
+        assert summary["ended"] == "vehicle powered off", summary
     assert json.loads((out / "summary.json").read_text())["events"] == []
