@@ -113,6 +113,8 @@ def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
             f"median ({name}): command-to-summary {wall:.1f} s, around the flight {around:.1f} s, flying {flying:.1f} s"
         )
     if before:
+        sha = subprocess.run(["git", "-C", str(before), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        lines.append(f"before: {before}, commit {sha.stdout.strip() or 'unknown'}")
         (a, b), names = (med["this"], med["before"]), ("command-to-summary", "around the flight", "flying")
         lines.append("before/this: " + ", ".join(f"{n} {y / x:.2f}x" for n, x, y in zip(names, a, b, strict=True)))
     return "\n".join(lines), t_total
