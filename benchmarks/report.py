@@ -66,6 +66,12 @@ def stamp(wall_s: float) -> str:
     return f"*Ran {now} on {machine()}; {wall_s:.0f} s wall.*"
 
 
+def commit_of(tree: str | Path) -> str:
+    """The short commit a checkout is at ("unknown" outside git)."""
+    r = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    return r.stdout.strip() or "unknown"
+
+
 def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
     """The README's main job, timed end to end, three times (warm cache);
     with ``before`` (another checkout) its flights take turns with that
@@ -113,8 +119,7 @@ def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
             f"median ({name}): command-to-summary {wall:.1f} s, around the flight {around:.1f} s, flying {flying:.1f} s"
         )
     if before:
-        sha = subprocess.run(["git", "-C", str(before), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
-        lines.append(f"before: {before}, commit {sha.stdout.strip() or 'unknown'}")
+        lines.append(f"before: {before}, commit {commit_of(before)}")
         (a, b), names = (med["this"], med["before"]), ("command-to-summary", "around the flight", "flying")
         lines.append("before/this: " + ", ".join(f"{n} {y / x:.2f}x" for n, x, y in zip(names, a, b, strict=True)))
     return "\n".join(lines), t_total
@@ -275,10 +280,8 @@ def main(argv: list[str] | None = None) -> int:
             out, wall = default_flight(work, args.profile_before) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
-                sha = subprocess.run(
-                    ["git", "-C", args.profile_before, "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-                ).stdout.strip()
-                out = f"after (this tree):\n{out}\n\nbefore ({args.profile_before}, commit {sha or 'unknown'}):\n{old}"
+                before = f"{args.profile_before}, commit {commit_of(args.profile_before)}"
+                out = f"after (this tree):\n{out}\n\nbefore ({before}):\n{old}"
                 wall += old_wall
             shown = cmd or "heliform-gcs fly   # three times (with --profile-before: turn about with that tree's)"
             parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{stamp(wall)}\n\n```text\n{out}\n```\n")

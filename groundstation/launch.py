@@ -82,13 +82,10 @@ class ForkedChild:
 
 def _name_process(name: str) -> None:
     """The kernel's name of this process (15 bytes), where Linux has it."""
-    try:
+    with contextlib.suppress(ImportError, OSError, AttributeError):  # no libc prctl: the name stays
         import ctypes
 
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(15, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)  # PR_SET_NAME
-    except (OSError, AttributeError):  # no libc prctl: the name stays
-        pass
+        ctypes.CDLL(None).prctl(15, ctypes.c_char_p(name.encode()[:15]), 0, 0, 0)  # PR_SET_NAME
 
 
 def can_fork() -> bool:
@@ -149,7 +146,6 @@ def start(name: str, args: list[str], log: IO, env: dict[str, str]) -> subproces
             # Never back into the ground station's code, its atexit hooks or
             # its objects' finalizers: this process is the program only.
             os._exit(code if isinstance(code, int) else 1)
-    raise AssertionError("unreachable")  # pragma: no cover
 
 
 __all__ = ["PROGRAMS", "ForkedChild", "can_fork", "preload", "start"]

@@ -566,10 +566,15 @@ class SimVehicle:
     # ------------------------------------------------------------ output
 
     def send_to(self, msg, addr: tuple[str, int]) -> None:
-        try:
-            self.sock.sendto(self.codec.encode(msg), addr)
-        except OSError:
-            self.counters["tx_errors"] += 1
+        self._send(self.codec.encode(msg), (addr,))
+
+    def _send(self, data: bytes, dests) -> None:
+        """One datagram to each of ``dests``; a failed send is counted, never raised."""
+        for d in dests:
+            try:
+                self.sock.sendto(data, d)
+            except OSError:
+                self.counters["tx_errors"] += 1
 
     def restart_streams(self) -> None:
         """Every stream due now (the stream clock jumped, e.g. a start gate opened)."""
@@ -614,22 +619,13 @@ class SimVehicle:
                 frames.append(data)
             # One datagram per destination and step: MAVLink frames may share
             # a UDP datagram, and it halves the syscalls at 100 Hz.
-            data = b"".join(frames)
-            for d in dests:
-                try:
-                    self.sock.sendto(data, d)
-                except OSError:
-                    self.counters["tx_errors"] += 1
+            self._send(b"".join(frames), dests)
         texts = self.autopilot.texts
         while texts:
             severity, text = texts.popleft()
             # MAVLink's STATUSTEXT carries 50 characters.
             data = self.codec.encode(mav.MAVLink_statustext_message(SEVERITY[severity], text[:50].encode()))
-            for d in peers + [a.sockaddr for a in self.outs]:
-                try:
-                    self.sock.sendto(data, d)
-                except OSError:
-                    self.counters["tx_errors"] += 1
+            self._send(data, peers + [a.sockaddr for a in self.outs])
 
     def power_off(self) -> None:
         """The simulation is over: a last HEARTBEAT with MAV_STATE_POWEROFF
@@ -640,12 +636,7 @@ class SimVehicle:
             return  # rebooting: silent
         hb = self._build("HEARTBEAT")
         hb.system_status = mav.MAV_STATE_POWEROFF
-        data = self.codec.encode(hb)
-        for d in list(self.peers) + [a.sockaddr for a in self.outs]:
-            try:
-                self.sock.sendto(data, d)
-            except OSError:
-                self.counters["tx_errors"] += 1
+        self._send(self.codec.encode(hb), list(self.peers) + [a.sockaddr for a in self.outs])
 
     def repeat_state(self) -> None:
         """Lockstep: send this step's state (ATTITUDE + LOCAL_POSITION_NED)
@@ -653,12 +644,7 @@ class SimVehicle:
         command it asked for) would otherwise stall the step for as long as
         the companion lives; a companion answers a state it has already
         solved with the same command again (docs/sitl.md)."""
-        data = self._frame("ATTITUDE") + self._frame("LOCAL_POSITION_NED")
-        for d in list(self.peers):
-            try:
-                self.sock.sendto(data, d)
-            except OSError:
-                self.counters["tx_errors"] += 1
+        self._send(self._frame("ATTITUDE") + self._frame("LOCAL_POSITION_NED"), list(self.peers))
         self.counters["lockstep_repeats"] += 1
 
     def _frame(self, name: str) -> bytes:

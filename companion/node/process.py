@@ -208,13 +208,13 @@ class Companion:
             # autopilot's estimator latency and its clock's error: near the end,
             # a vehicle that says it powers off (the simulator's end) ends the
             # run, and so do states that stop coming (not a lost link then).
-            v = self.vehicle
-            if self._ending(duration_s) and v.powered_off:
-                self.ended = "vehicle powered off"
-                break
-            if self._ending(duration_s) and not v.alive(now, self.o.vehicle_timeout_s):
-                self.ended = "vehicle silent"
-                break
+            if self._ending(duration_s):
+                if self.vehicle.powered_off:
+                    self.ended = "vehicle powered off"
+                    break
+                if not self.vehicle.alive(now, self.o.vehicle_timeout_s):
+                    self.ended = "vehicle silent"
+                    break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 self.net.plan = self._plan_to_share()
                 self.net.publish(self.vehicle.x, self.vehicle.t_us, time.monotonic())
