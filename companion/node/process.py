@@ -185,6 +185,7 @@ class Companion:
         self._timed = list(o.timed_roles)
         self._next_sync = 0.0
         self.ended: str | None = None  # why run() returned: duration, vehicle powered off, ...
+        self._role_wall = -math.inf  # wall time the last role was taken (a new leader's grace)
 
     # ------------------------------------------------------------ loop
 
@@ -367,7 +368,14 @@ class Companion:
                 self._step_seen.update({s: net.peers[s].t_us for s in role.leaders if s in net.peers})
                 return
             now = time.monotonic()
-            if not all(net.alive(s, now, self.o.lockstep_wait_s) for s in missing):
+            # A leader heard is waited for while it is heard; one not heard
+            # yet for lockstep_wait_s after the role was taken (its process
+            # may be a moment behind ours, its first frames lost before our
+            # socket existed), so that the first steps do not depend on which
+            # process came up first.
+            wait_s = self.o.lockstep_wait_s
+            just_taken = now - self._role_wall <= wait_s
+            if not all(net.alive(s, now, wait_s) or (just_taken and s not in net.peer_heard) for s in missing):
                 self.sup.counters["lockstep_leader_misses"] += 1
                 return
             # The stream may not be asked for yet (the first step; a timed role's new leaders: now).
@@ -462,6 +470,7 @@ class Companion:
 
     def _take(self, role: Role | None) -> None:
         if role is not None:
+            self._role_wall = time.monotonic()
             v = self.vehicle
             self.step.set_role(role, v.t, v.x, self.net.peers)
             self.sup.taken(role)
