@@ -176,15 +176,16 @@ SECTIONS = {
         "Where a step goes, per process (`python benchmarks/step_profile.py`)",
         "python benchmarks/step_profile.py --duration 20",
         "The default flight for 20 simulated seconds with the sampling profiler py-spy (the `profile` extra) "
-        "attached to every process once it flies: per process kind, µs per simulated step in each category "
-        "and its share of the process's busy time. With `--profile-before DIR` (a checkout of an older "
-        "commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code follows. "
-        "Every process waits for most of each step: the lockstep chain runs the simulator's step (its world "
-        "and its sends) while every companion waits for its state, then the six companions share the two "
-        "cores. A companion's busy time is mostly its controller step (the update, the leaders' forecast, "
-        "the plan it shares), its sends (a socket call that wakes the receiver is charged to the sender) "
-        "and its decoding; the simulator's is its sends and its world (the plants and each autopilot's "
-        "sensors).",
+        "attached to every process once it flies. The first table is the sampler's: per process kind, µs of "
+        "wall time per simulated step in each category and its share of the process's busy time. Busy is not "
+        "CPU: on two cores every datagram that wakes one of the seven processes preempts another, and a "
+        "preempted process is sampled as busy where it stands, most often in the socket call whose wake-up "
+        "preempted it. The second table is CPU time: each process's own from /proc over the same window, "
+        "split by the phases of its loop that the companion and the simulator count with "
+        "`HELIFORM_CPU_PHASES=1` (docs/groundstation.md). With `--profile-before DIR` (a checkout of an "
+        "older commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code "
+        "follows (its CPU by /proc only, if it predates the phase count). The profiler's own sampling "
+        "slows the flight; the CPU shares are what to read.",
     ),
     "campaign": (
         "A 100-seed campaign of the paper's scenario (`heliform-gcs campaign`)",

@@ -12,20 +12,31 @@ simulator, to every companion and to the ground station, each sampled with
 its idle time included. Every sample is put in one category by the innermost
 frame that names one (the controller's numerics, MAVLink decode and encode,
 socket sends and receives, status traffic, the simulated world, waiting in
-select/sleep), and the table gives, per process kind, the wall and CPU time
-per simulated 10 ms step that each category takes.
+select/sleep), and the first table gives, per process kind, the wall time per
+simulated 10 ms step that each category takes.
 
 Sampling sees Python frames only: a socket call is charged to the Python
 function that makes it, and a numba kernel to the function that calls it.
 The ground station's receive waits in its socket's time-out, so it is
 counted as waiting. The fractions are what a sampling profiler measures; the absolute figures
 scale with the machine's load, the fractions much less.
+
+A sampler's busy time is not CPU time: a process that is runnable but
+preempted (on two cores, every datagram that wakes one of seven processes
+preempts another) is sampled as busy where it stands, most often in the
+socket call whose wake-up preempted it. So the second table is CPU time:
+each process's own from /proc over the same window, split by the phases
+of its loop that the companion and the simulator count themselves when
+``HELIFORM_CPU_PHASES=1`` (their thread's CPU clock read at every switch
+of phase, ``companion.core.perf``), set here for the flight. A tree from
+before that count has the /proc totals only.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -71,6 +82,15 @@ def kind(name: str) -> str:
     return "companion" if name.startswith("companion") else name
 
 
+def cpu_s(pid: int) -> float | None:
+    """A live process's CPU seconds (user and system) from /proc; None once it is gone."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port: int, tree: Path = ROOT) -> dict:
     spy = shutil.which("py-spy")
     if spy is None:
@@ -80,7 +100,10 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
     cmd += ["--no-progress", "--duration", str(duration), "--base-port", str(base_port)]
     # ``python -m`` imports from its working folder first, and the children
     # inherit it: the flight runs the tree's code.
-    fly = subprocess.Popen(cmd, cwd=tree, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    env = dict(os.environ, HELIFORM_CPU_PHASES="1")
+    log_path = folder / "fly.log"
+    with open(log_path, "w") as log_file:
+        fly = subprocess.Popen(cmd, cwd=tree, stdout=log_file, stderr=subprocess.STDOUT, env=env)
     info_path = out / "flight.json"
     info: dict = {}
     # Attach once the flight flies: the kernels' load and the role handshake
@@ -105,7 +128,19 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
             ),
             raw,
         )
-    log, _ = fly.communicate()
+    # CPU of every process over the window the profiler sees: from attaching
+    # until the simulator's last step (its process ends then).
+    pids = info.get("pids", {})
+    first = {name: cpu_s(pid) for name, pid in pids.items()}
+    last = dict(first)
+    while fly.poll() is None:
+        if "sitl" in pids and cpu_s(pids["sitl"]) is not None:
+            for name, pid in pids.items():
+                now = cpu_s(pid)
+                if now is not None:
+                    last[name] = now
+        time.sleep(0.1)
+    log = log_path.read_text()
     for p, _raw in spies.values():
         p.wait(timeout=60)
     if fly.returncode != 0:
@@ -114,9 +149,14 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
     sitl = json.loads((out / "sitl.json").read_text())
     steps = round(summary["simulated_s"] * 100.0)
     flying_wall = summary["simulated_s"] / sitl["sim_to_wall"]
-    cpu_s = {"sitl": sitl.get("cpu_s", 0.0)}
+    cpu = {"sitl": sitl.get("cpu_s", 0.0)}
+    phases: dict[str, Counter] = defaultdict(Counter)
+    phases["sitl"].update(sitl.get("cpu_phases_s", {}))
     for s in summary["helicopters"]:
-        cpu_s[f"companion{s}"] = json.loads((out / f"companion{s}.json").read_text()).get("cpu_s", 0.0)
+        comp = json.loads((out / f"companion{s}.json").read_text())
+        cpu[f"companion{s}"] = comp.get("cpu_s", 0.0)
+        phases["companion"].update(comp.get("cpu_phases_s", {}))
+    window = {name: last[name] - first[name] for name in pids if first.get(name) is not None}
     samples: dict[str, Counter] = defaultdict(Counter)
     processes: Counter = Counter()
     for name, (_p, raw) in spies.items():
@@ -140,7 +180,9 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
         "rate_hz": rate,
         "processes": dict(processes),
         "samples": {k: dict(v) for k, v in samples.items()},
-        "cpu_s": cpu_s,
+        "cpu_s": cpu,
+        "window_cpu_s": window,
+        "cpu_phases_s": {k: dict(v) for k, v in phases.items() if v},
     }
 
 
@@ -166,6 +208,7 @@ def table(result: dict) -> str:
             lines.append(f"{k:<10} {c:<11} {us:8.1f} {share:>13}")
         total = sum(counts.values()) / rate / n / steps * 1e6
         lines.append(f"{k:<10} {'(all)':<11} {total:8.1f}")
+    lines += ["", cpu_table(result)]
     cpu = result["cpu_s"]
     comp = [v for s, v in cpu.items() if s.startswith("companion")]
     per_heli_ms = (sum(comp) + cpu["sitl"]) / max(len(comp), 1) / (steps / 100.0) * 1e3
@@ -175,6 +218,29 @@ def table(result: dict) -> str:
         f"({1e6 * result['flying_wall_s'] / steps:.0f} µs per step); "
         f"CPU per helicopter per simulated second, its share of the simulator included: {per_heli_ms:.0f} ms"
     )
+    return "\n".join(lines)
+
+
+def cpu_table(result: dict) -> str:
+    """Per process kind: CPU µs per step from /proc over the profiled window
+    (averaged over the processes of the kind), and, where the processes
+    counted their phases, that CPU split by phase in their shares."""
+    steps = result["steps"]
+    window = result.get("window_cpu_s", {})
+    phases = result.get("cpu_phases_s", {})
+    lines = [f"{'process':<10} {'CPU phase':<13} {'µs/step':>8} {'share of CPU':>12}"]
+    for k in ("sitl", "companion", "gcs"):
+        own = [v for name, v in window.items() if kind(name) == k]
+        if not own:
+            continue
+        per_step = sum(own) / len(own) / steps * 1e6
+        counted = phases.get(k, {})
+        total = sum(counted.values())
+        if total > 0:
+            for name, v in sorted(counted.items(), key=lambda kv: -kv[1]):
+                if v / total >= 0.0005:
+                    lines.append(f"{k:<10} {name:<13} {per_step * v / total:8.1f} {100.0 * v / total:11.1f}%")
+        lines.append(f"{k:<10} {'(all, /proc)':<13} {per_step:8.1f}")
     return "\n".join(lines)
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from companion.config.scenario import Scenario
 from companion.config.statelog import StateLog
+from companion.core.perf import CpuPhases
 from companion.mav.link import Address, udp_socket
 from companion.mav.signing import Signing
 from sim_backend.vehicle import SimVehicle, VehicleOptions
@@ -95,6 +96,7 @@ class Simulator:
         self._selector = selectors.DefaultSelector()
         self.log: StateLog | None = None
         self.world = World.from_scenario(scenario, opts.seed, opts.failsafe_timeout_s, opts.max_plant_step_s)
+        self.perf = self.world.perf = CpuPhases()  # CPU by phase, when HELIFORM_CPU_PHASES=1
         seed = self.world.seed
         self.dt = 1.0 / scenario.control_rate_hz
         self.counters: Counter[str] = Counter()
@@ -137,7 +139,9 @@ class Simulator:
     def _pump(self, timeout: float) -> int:
         """Handle what arrives within ``timeout`` s (0: only what is there)."""
         handled = 0
+        left = self.perf.switch("wait")
         for key, _ in self._selector.select(timeout=max(timeout, 0.0)):
+            self.perf.switch("commands in")
             sock, vehicle = key.fileobj, key.data
             for _ in range(MAX_DATAGRAMS_PER_PUMP):
                 try:
@@ -151,6 +155,7 @@ class Simulator:
                 handled += 1
             else:
                 self.counters["pump_caps_hit"] += 1
+        self.perf.switch(left)
         return handled
 
     # ------------------------------------------------------------ stepping
@@ -160,23 +165,29 @@ class Simulator:
         with ``defer_log`` once the next telemetry is out (``_write_log``):
         in lockstep every companion waits for that telemetry, and the log's
         record is the same either way (nothing changes the world between)."""
+        left = self.perf.switch("world")
         self.world.step(None, self.dt)  # the commands reached the world as they arrived
+        self.perf.switch(left)
         self._log_pending = True
         if not defer_log:
             self._write_log()
 
     def _write_log(self) -> None:
         if self.log is not None and self._log_pending:
+            left = self.perf.switch("log")
             world = self.world
             states = world.states
             self.log.write(world.t, [(states[i], ap.applied) for i, ap in enumerate(world.autopilots)])
+            self.perf.switch(left)
         self._log_pending = False
 
     def _lockstep_step(self) -> None:
         t_us = round(self.t * 1e6)
         clock = None if self._gate_open else time.monotonic() - self.wall_start
+        self.perf.switch("telemetry")
         for v in self.vehicles:
             v.telemetry(self.t, clock)
+        self.perf.switch("loop")
         self._write_log()  # the last step's record, while the companions solve this one
         start = time.monotonic()
         repeat_every = max(self.options.lockstep_timeout_s, REPEAT_MIN_S)
@@ -268,8 +279,10 @@ class Simulator:
             if now > target + 10 * self.dt:  # far behind: drop the backlog instead of racing to catch up
                 self._rt_origin = now - self.step_index * self.dt
         self._physics()
+        self.perf.switch("telemetry")
         for v in self.vehicles:
             v.telemetry(self.t)
+        self.perf.switch("loop")
         end = self._rt_origin + self.step_index * self.dt
         while True:
             remaining = end - time.monotonic()
@@ -288,6 +301,7 @@ class Simulator:
         if realtime:
             for v in self.vehicles:
                 v.telemetry(self.t)
+        self.perf.begin("loop")
         try:
             while not self._stop.is_set():
                 if duration_s is not None and self.t >= duration_s - 1e-9:
@@ -302,6 +316,7 @@ class Simulator:
                     self.log.flush()
             for v in self.vehicles:
                 v.power_off()
+            self.perf.switch("end")
         finally:
             self._write_log()  # the last step's record: no telemetry follows it
             if self.log is not None:
@@ -331,7 +346,7 @@ class Simulator:
             "cpu_s": time.process_time(),
             "counters": dict(self.counters),
             "vehicles": per_vehicle,
-        }
+        } | ({"cpu_phases_s": self.perf.totals()} if self.perf.enabled else {})
 
     def close(self) -> None:
         for v in self.vehicles:

@@ -50,6 +50,7 @@ import numpy as np
 from companion.config.fleet import FleetSpec
 from companion.config.scenario import GustSpec, Scenario, TurbulenceSpec
 from companion.core.params import HeliParams
+from companion.core.perf import CpuPhases
 from companion.core.state import NX
 from companion.mav.protocol import HOVER_HOLD, LAND, OFFBOARD, STANDBY
 from sim_backend.hoverhold import HoverHold
@@ -272,6 +273,7 @@ class World:
         # profile's (sim_backend.autopilot), built anew on every reset.
         self.autopilot_factory = autopilot_factory or Autopilot
         self._k = np.empty((6, NX))
+        self.perf = CpuPhases(enabled=False)  # the simulator hands in its own (CPU by phase)
         self._substeps: dict[float, int] = {}
         self.reset(seed)
 
@@ -374,10 +376,14 @@ class World:
         substeps = self._substeps.get(dt)
         if substeps is None:
             substeps = self._substeps[dt] = max(1, math.ceil(dt / self.max_plant_step_s - 1e-9))
+        perf = self.perf
+        left = perf.switch("wind")
         forces = self.wind.forces()
+        perf.switch("plant")
         for i, ap in enumerate(self.autopilots):
             u_i = ap.control(self.t, dt)
             ap.settle(step_into(self._x[i], u_i, self._packed[i], forces[i], dt, substeps, self.ground_down_m, self._k))
+        perf.switch("wind")
         self.wind.advance(dt)
         # t = k dt since the last change of dt, not a running sum: a constant
         # rate gives the exact grid (k * dt), however long the flight.
@@ -387,7 +393,9 @@ class World:
         self.steps += 1
         self.t = self._t_base + self._k_since * dt
         if self.sensors is not None:
+            perf.switch("sensors")
             self.sensors.sample(self.t, self._x)
+        perf.switch(left)
         return self._x.copy()
 
     # ------------------------------------------------------------ state

@@ -38,6 +38,7 @@ from companion.config.scenario import Scenario
 from companion.core.dynamics import hover_trim
 from companion.core.formation import TRACK
 from companion.core.path import VirtualLeader
+from companion.core.perf import CpuPhases
 from companion.mav.autopilots import OFFBOARD, profile_named
 from companion.mav.codec import Codec, mav
 from companion.mav.link import Address, AddressError, Link, open_link, udp_socket
@@ -168,6 +169,7 @@ class Companion:
         self.own_plan = None  # what the last solve planned (shared with the next state)
         self.warmup_s = math.nan  # set by the caller that loaded the kernels
         self._sel = selectors.DefaultSelector()
+        self.perf = CpuPhases()  # CPU by phase, when HELIFORM_CPU_PHASES=1
         self._vehicle_fd = vehicle_link.fileno()
         self._sel.register(self._vehicle_fd, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
@@ -195,7 +197,10 @@ class Companion:
         if self.o.initial_role is not None:
             self._take(self.sup.offer(self.sup.validate(self.o.initial_role), self.net.peers))
         self.ended = "stopped"  # unless the loop ends on its own
+        perf = self.perf
+        perf.begin("loop")
         while not self._stop:
+            perf.switch("loop")
             now = time.monotonic()
             if wall_limit_s is not None and now - start > wall_limit_s:
                 self.ended = "wall limit"
@@ -217,6 +222,7 @@ class Companion:
                     self.ended = "vehicle silent"
                     break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
+                perf.switch("publish")
                 self.net.plan = self._plan_to_share()
                 self.net.publish(self.vehicle.x, self.vehicle.t_us, time.monotonic())
                 self._control()
@@ -224,13 +230,16 @@ class Companion:
                 # The simulator repeats a step it still waits for (lockstep, a
                 # datagram lost): the same command again, and our state again
                 # for followers that may have lost it. Nothing is solved twice.
+                perf.switch("publish")
                 self.net.publish(self.vehicle.x, self.vehicle.t_us, time.monotonic())
             elif self._unsolved() and self._leaders_fresh():
                 # The clock stands still (a lockstep start gate) and this step's
                 # leader data has now come, or its first role: solve it now.
                 self._control()
             self.vehicle.repeated = False
+            perf.switch("housekeeping")
             self._housekeeping(time.monotonic())
+        perf.switch("end")
         return self.summary()
 
     def _ending(self, duration_s: float | None) -> bool:
@@ -240,6 +249,7 @@ class Companion:
     def _control(self) -> None:
         """One step from a fresh state: wait (lockstep), solve, command."""
         sup, step, v = self.sup, self.step, self.vehicle
+        self.perf.switch("control")
         self.own_plan = None  # nothing to share unless this step solves
         if self._timed and sup.role is not None:
             self._timed_role()
@@ -284,14 +294,16 @@ class Companion:
         plan (``planned`` False: a hold, a failed or skipped solve) the
         hover trim's attitude at the heading flown, no rotation."""
         v = self.vehicle
+        left = self.perf.switch("command")
         if self.o.output == "actuators":
             v.command(u, stamp_ms, self.params)
-            return
-        x = self._planned_state() if planned else None
-        if x is None:
-            x = hover_trim(self.params, float(v.x[8])).state.copy()
-            x[8] = v.x[8]
-        v.attitude(stamp_ms, x[6:9], x[9:12], float(u[2]), self.params)
+        else:
+            x = self._planned_state() if planned else None
+            if x is None:
+                x = hover_trim(self.params, float(v.x[8])).state.copy()
+                x[8] = v.x[8]
+            v.attitude(stamp_ms, x[6:9], x[9:12], float(u[2]), self.params)
+        self.perf.switch(left)
 
     def _planned_state(self) -> np.ndarray | None:
         """The controller's predicted state ``ATTITUDE_LOOKAHEAD_S`` ahead:
@@ -310,7 +322,10 @@ class Companion:
 
     def _update(self, inputs):
         obstacles = self.step.obstacles(self.vehicle.t, self.o.sysid, self.net.peers)
-        return self.step.update(self.vehicle.t, self.vehicle.x, inputs, obstacles)
+        left = self.perf.switch("controller")
+        result = self.step.update(self.vehicle.t, self.vehicle.x, inputs, obstacles)
+        self.perf.switch(left)
+        return result
 
     def _plan_to_share(self):
         """The last solve's plan, on every k-th step of the vehicle's clock
@@ -409,17 +424,21 @@ class Companion:
             if fd >= 0:
                 self._sel.register(fd, selectors.EVENT_READ, "vehicle")
             self._vehicle_fd = fd
+        left = self.perf.switch("wait")
         for key, _ in self._sel.select(timeout=max(timeout, 0.0)):
             now = time.monotonic()
             if key.data == "vehicle":
                 if not network_only:
+                    self.perf.switch("vehicle in")
                     new_state |= self.vehicle.drain(now)
             else:
+                self.perf.switch("network in")
                 for m, addr in self.net.drain(now):
                     if m.get_type() == "TIMESYNC":
                         self._timesync(m, addr)
                     else:
                         self._command_long(m, addr)
+        self.perf.switch(left)
         return new_state
 
     def _timesync(self, m, addr: tuple[str, int]) -> None:
@@ -578,7 +597,7 @@ class Companion:
             "codec": dict(self.codec.counters),
             "clock": self._clock_summary(),
             "ended": self.ended,
-        }
+        } | ({"cpu_phases_s": self.perf.totals()} if self.perf.enabled else {})
 
     def _clock_summary(self) -> dict | None:
         """Where the group clock came from and, by TIMESYNC, its offset and round trip."""

@@ -51,4 +51,5 @@ def test_a_real_fleet_flight_ends_without_a_lost_link(tmp_path):
         summary = json.loads((out / f"companion{s}.json").read_text())
         assert summary["state"] != "vehicle link lost", summary
         assert summary["ended"] == "vehicle powered off", summary
+        assert "cpu_phases_s" not in summary  # counted only when HELIFORM_CPU_PHASES=1 asks for it
     assert json.loads((out / "summary.json").read_text())["events"] == []
