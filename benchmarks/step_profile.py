@@ -82,13 +82,18 @@ def kind(name: str) -> str:
     return "companion" if name.startswith("companion") else name
 
 
-def cpu_s(pid: int) -> float | None:
-    """A live process's CPU seconds (user and system) from /proc; None once it is gone."""
+def usage(pid: int) -> tuple[float, int, int] | None:
+    """A live process's CPU seconds (user and system), and its voluntary
+    (it waited: each one a wake-up to come) and involuntary (it was
+    preempted) context switches, from /proc; None once it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        status = Path(f"/proc/{pid}/status").read_text()
     except (OSError, IndexError):
         return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    switches = dict(line.split(":\t") for line in status.splitlines() if "ctxt_switches" in line)
+    cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return cpu, int(switches["voluntary_ctxt_switches"]), int(switches["nonvoluntary_ctxt_switches"])
 
 
 def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port: int, tree: Path = ROOT) -> dict:
@@ -131,12 +136,12 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
     # CPU of every process over the window the profiler sees: from attaching
     # until the simulator's last step (its process ends then).
     pids = info.get("pids", {})
-    first = {name: cpu_s(pid) for name, pid in pids.items()}
+    first = {name: usage(pid) for name, pid in pids.items()}
     last = dict(first)
     while fly.poll() is None:
-        if "sitl" in pids and cpu_s(pids["sitl"]) is not None:
+        if "sitl" in pids and usage(pids["sitl"]) is not None:
             for name, pid in pids.items():
-                now = cpu_s(pid)
+                now = usage(pid)
                 if now is not None:
                     last[name] = now
         time.sleep(0.1)
@@ -156,7 +161,12 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
         comp = json.loads((out / f"companion{s}.json").read_text())
         cpu[f"companion{s}"] = comp.get("cpu_s", 0.0)
         phases["companion"].update(comp.get("cpu_phases_s", {}))
-    window = {name: last[name] - first[name] for name in pids if first.get(name) is not None}
+    # (CPU s, wake-ups, preemptions) of each process over the window.
+    window = {
+        name: tuple(b - a for a, b in zip(first[name], last[name], strict=True))
+        for name in pids
+        if first.get(name) is not None
+    }
     samples: dict[str, Counter] = defaultdict(Counter)
     processes: Counter = Counter()
     for name, (_p, raw) in spies.items():
@@ -181,7 +191,7 @@ def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port:
         "processes": dict(processes),
         "samples": {k: dict(v) for k, v in samples.items()},
         "cpu_s": cpu,
-        "window_cpu_s": window,
+        "window_usage": window,
         "cpu_phases_s": {k: dict(v) for k, v in phases.items() if v},
     }
 
@@ -224,16 +234,21 @@ def table(result: dict) -> str:
 def cpu_table(result: dict) -> str:
     """Per process kind: CPU µs per step from /proc over the profiled window
     (averaged over the processes of the kind), and, where the processes
-    counted their phases, that CPU split by phase in their shares."""
+    counted their phases, that CPU split by phase in their shares; then
+    each kind's wake-ups and preemptions per step."""
     steps = result["steps"]
-    window = result.get("window_cpu_s", {})
+    window = result.get("window_usage", {})
     phases = result.get("cpu_phases_s", {})
     lines = [f"{'process':<10} {'CPU phase':<13} {'µs/step':>8} {'share of CPU':>12}"]
+    switches = []
     for k in ("sitl", "companion", "gcs"):
         own = [v for name, v in window.items() if kind(name) == k]
         if not own:
             continue
-        per_step = sum(own) / len(own) / steps * 1e6
+        per_step = sum(v[0] for v in own) / len(own) / steps * 1e6
+        wakes = sum(v[1] for v in own) / len(own) / steps
+        preempted = sum(v[2] for v in own) / len(own) / steps
+        switches.append(f"{k:<10} {wakes:8.2f} wake-ups and {preempted:5.2f} preemptions per step")
         counted = phases.get(k, {})
         total = sum(counted.values())
         if total > 0:
@@ -241,7 +256,7 @@ def cpu_table(result: dict) -> str:
                 if v / total >= 0.0005:
                     lines.append(f"{k:<10} {name:<13} {per_step * v / total:8.1f} {100.0 * v / total:11.1f}%")
         lines.append(f"{k:<10} {'(all, /proc)':<13} {per_step:8.1f}")
-    return "\n".join(lines)
+    return "\n".join([*lines, "", *switches])
 
 
 def main() -> int:

@@ -111,32 +111,42 @@ class Streams:
             self.interval[name] = 1.0 / hz if hz > 0 else 0.0
             self.due[name] = 0.0
         self._earliest = 0.0
+        self._on = [(n, iv) for n, iv in self.interval.items() if iv > 0]
 
     def set_interval(self, name: str, seconds: float) -> None:
         self.interval[name] = seconds
         self.due[name] = 0.0
         self._earliest = 0.0
+        self._on = [(n, iv) for n, iv in self.interval.items() if iv > 0]  # in the order they were first set
 
     def reset_default(self, name: str) -> None:
         hz = self.rates_hz.get(name, 0.0)
         self.set_interval(name, 1.0 / hz if hz > 0 else 0.0)
 
     def take_due(self, t: float) -> list[str]:
+        """The streams due at time t, each then due again one interval on.
+        Every vehicle calls it twice a step: plain comparisons, no builtins."""
         eps = 1e-9
         if t + eps < self._earliest:
             return []
         out = []
         earliest = math.inf
         due = self.due
-        for name, iv in self.interval.items():
-            if iv <= 0:
-                continue
+        for name, iv in self._on:
             d = due[name]
             if t + eps >= d:
                 out.append(name)
                 # Stay on the grid of the interval (no drift from late steps).
-                d = due[name] = max(d + iv, t + iv - eps) if d > 0 else t + iv
-            earliest = min(earliest, d)
+                if d > 0:
+                    d += iv
+                    late = t + iv - eps
+                    if late > d:
+                        d = late
+                else:
+                    d = t + iv
+                due[name] = d
+            if d < earliest:
+                earliest = d
         self._earliest = earliest
         return out
 
@@ -354,10 +364,12 @@ class SimVehicle:
             self.counters["rejected_group"] += 1
             return
         controls = msg.controls
-        if not all(math.isfinite(c) for c in controls[:4]):
+        c0, c1, c2, c3 = controls[0], controls[1], controls[2], controls[3]
+        isfinite = math.isfinite  # every vehicle, every step: no generators
+        if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
             self.counters["rejected_nonfinite"] += 1
             return
-        if any(abs(c) > ABSURD_CONTROL for c in controls[:4]):
+        if abs(c0) > ABSURD_CONTROL or abs(c1) > ABSURD_CONTROL or abs(c2) > ABSURD_CONTROL or abs(c3) > ABSURD_CONTROL:
             self.counters["rejected_absurd"] += 1  # no controller means ten times full scale
             return
         if msg.time_usec > self.boot_us(self.t) + MAX_STAMP_AHEAD_S * 1e6:
