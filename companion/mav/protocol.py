@@ -43,7 +43,6 @@ import numpy as np
 from companion.core.dynamics import rotation
 from companion.core.formation import L_ALPHA, L_L, N_LEADERS, TRACK
 from companion.core.plan import DEGREE, N_POINTS, Plan
-from companion.core.state import NX
 from companion.mav.codec import mav
 
 ROLE_COMMAND = mav.MAV_CMD_USER_1  # 31010
@@ -193,26 +192,27 @@ MAX_RATE_RPS = 100.0
 
 def odometry_to_state(m) -> np.ndarray | None:
     """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
-    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
-    values = (m.x, m.y, m.z, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, *m.q)
-    if not all(math.isfinite(v) for v in values):
-        return None
-    if max(abs(m.x), abs(m.y), abs(m.z)) > MAX_POSITION_M or max(abs(m.vx), abs(m.vy), abs(m.vz)) > MAX_SPEED_MPS:
-        return None
-    if max(abs(m.rollspeed), abs(m.pitchspeed), abs(m.yawspeed)) > MAX_RATE_RPS:
-        return None
-    if abs(sum(c * c for c in m.q) - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
-        return None
-    x = np.zeros(NX)
-    x[0:3] = (m.x, m.y, m.z)
+    cannot be a helicopter's (non-finite, absurd, not a unit quaternion).
+    Plain comparisons, no generators: every leader's state, every step."""
+    px, py, pz, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
+    p, q, r = m.rollspeed, m.pitchspeed, m.yawspeed
     w, a, b, c = m.q
-    x[6] = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
-    x[7] = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
-    x[8] = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
-    v_body = np.array([m.vx, m.vy, m.vz])
-    x[3:6] = rotation(x[6], x[7], x[8]) @ v_body if m.child_frame_id == mav.MAV_FRAME_BODY_FRD else v_body
-    x[9:12] = (m.rollspeed, m.pitchspeed, m.yawspeed)
-    return x
+    f = math.isfinite
+    finite = f(px) and f(py) and f(pz) and f(vx) and f(vy) and f(vz) and f(p) and f(q) and f(r)
+    if not (finite and f(w) and f(a) and f(b) and f(c)):
+        return None
+    if max(abs(px), abs(py), abs(pz)) > MAX_POSITION_M or max(abs(vx), abs(vy), abs(vz)) > MAX_SPEED_MPS:
+        return None
+    if max(abs(p), abs(q), abs(r)) > MAX_RATE_RPS:
+        return None
+    if abs(w * w + a * a + b * b + c * c - 1.0) > 1e-3:  # float32 quaternions are unit to ~1e-7
+        return None
+    roll = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
+    yaw = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
+    if m.child_frame_id == mav.MAV_FRAME_BODY_FRD:
+        vx, vy, vz = (rotation(roll, pitch, yaw) @ np.array([vx, vy, vz])).tolist()
+    return np.array([px, py, pz, vx, vy, vz, roll, pitch, yaw, p, q, r], dtype=float)
 
 
 def euler_to_quaternion(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:

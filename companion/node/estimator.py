@@ -67,39 +67,46 @@ class StateFilter:
         self.innov_ms = self.wide_ms
 
     def update(self, t: float, z: np.ndarray) -> np.ndarray:
-        """The filtered state at time t [s] from measurement z (12,)."""
+        """The filtered state at time t [s] from measurement z (12,).
+
+        In plain floats: it runs for every state at the control rate, and
+        numpy's per-call overhead on three-vectors was most of its cost.
+        Each operation is numpy's elementwise one, so the result is the same
+        to the bit (the norm as numpy's: the square root of the sum of
+        squares in order)."""
         if self.x is None or t <= self.t or t - self.t > 1.0:
             self.x = np.array(z, dtype=float)
             self.t = t
             return self.x.copy()
         dt = t - self.t
-        x = self.x
-        pred = x[0:3] + z[3:6] * dt
-        innov = z[0:3] - pred
-        size = float(np.linalg.norm(innov))
+        x = self.x.tolist()
+        out = np.asarray(z, dtype=float).tolist()
+        pred = [x[0] + out[3] * dt, x[1] + out[4] * dt, x[2] + out[5] * dt]
+        innov = [out[0] - pred[0], out[1] - pred[1], out[2] - pred[2]]
+        size = math.sqrt(innov[0] * innov[0] + innov[1] * innov[1] + innov[2] * innov[2])
+        kp, kv = self.kp, self.kv
         if size > max(self.gate_m, 6.0 * math.sqrt(self.innov_ms)):
             if self.gated_since is None:
                 self.gated_since = t
             if t - self.gated_since < self.gate_s:
                 self.gated += 1
-                out = np.array(z, dtype=float)
                 out[0:3] = pred
-                out[3:6] = x[3:6] + self.kv * (z[3:6] - x[3:6])
-                self.x, self.t = out, t
-                return out.copy()
-            pred = z[0:3].copy()  # it persisted: the new position is the position
-            innov = np.zeros(3)
-            x[3:6] = z[3:6]
+                out[3:6] = [x[k] + kv * (out[k] - x[k]) for k in (3, 4, 5)]
+                self.x, self.t = np.array(out), t
+                return self.x.copy()
+            pred = out[0:3]  # it persisted: the new position is the position
+            innov = [0.0, 0.0, 0.0]
+            x[3:6] = out[3:6]
             self.innov_ms = self.wide_ms
         else:
             # About two seconds of memory at 100 Hz.
             self.innov_ms += 0.005 * (size * size - self.innov_ms)
         self.gated_since = None
-        out = np.array(z, dtype=float)
-        out[0:3] = pred + self.kp * innov
-        out[3:6] = x[3:6] + self.kv * (z[3:6] - x[3:6])
-        self.x, self.t = out, t
-        return out.copy()
+        vel = [x[k] + kv * (out[k] - x[k]) for k in (3, 4, 5)]
+        out[0:3] = [pred[k] + kp * innov[k] for k in (0, 1, 2)]
+        out[3:6] = vel
+        self.x, self.t = np.array(out), t
+        return self.x.copy()
 
     @staticmethod
     def noise_factor(gain: float) -> float:
