@@ -38,6 +38,20 @@ def free_block(size: int = 300) -> int:
     raise RuntimeError("no free port block")
 
 
+def fly_quietly(scenario: Path, out: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    """``heliform-gcs fly SCENARIO --out OUT`` as a user runs it, without the
+    progress bar, plots or ground-station stream, on a free port block."""
+    quiet = ("--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block()))
+    return subprocess.run(
+        [PY, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), *quiet],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+    )
+
+
 def write_scenario(path: Path, vehicles: list[dict], waypoints=((0, 0, -10),), duration=30.0, seed=1, **extra) -> Path:
     doc = {
         "schema": "heliform/scenario/1",

@@ -5,13 +5,8 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
-from pathlib import Path
 
-from support.flight import free_block, write_scenario
-
-ROOT = Path(__file__).resolve().parents[2]
+from support.flight import fly_quietly, write_scenario
 
 COMPANION_PHASES = {"loop", "wait", "vehicle in", "network in", "publish", "control", "controller", "command"}
 SIM_PHASES = {"loop", "wait", "commands in", "world", "plant", "telemetry", "log"}
@@ -30,15 +25,7 @@ def test_a_flight_with_cpu_phases_reports_them_per_process(tmp_path):
     }
     scenario = write_scenario(tmp_path / "s.yaml", vehicles, duration=2.0, formation=formation)
     out = tmp_path / "run"
-    quiet = ("--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block()))
-    r = subprocess.run(
-        [sys.executable, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), *quiet],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env=dict(os.environ, HELIFORM_CPU_PHASES="1"),
-    )
+    r = fly_quietly(scenario, out, env=dict(os.environ, HELIFORM_CPU_PHASES="1"))
     assert r.returncode == 0, r.stdout + r.stderr
     for name, expected in (("companion1", COMPANION_PHASES - {"network in"}), ("companion2", COMPANION_PHASES)):
         summary = json.loads((out / f"{name}.json").read_text())

@@ -8,15 +8,10 @@ as a lost vehicle link."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-from pathlib import Path
 
-from support.flight import free_block, write_scenario
+from support.flight import fly_quietly, write_scenario
 
 from groundstation.analysis import read_tlog
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_a_real_fleet_flight_ends_without_a_lost_link(tmp_path):
@@ -35,14 +30,7 @@ def test_a_real_fleet_flight_ends_without_a_lost_link(tmp_path):
     fleet = {"vehicles": {1: {"unix_error_ms": -3.0}, 2: {"unix_error_ms": -3.0}}}
     scenario = write_scenario(tmp_path / "s.yaml", vehicles, duration=3.0, fleet=fleet, formation=formation)
     out = tmp_path / "run"
-    quiet = ("--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block()))
-    r = subprocess.run(
-        [sys.executable, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), *quiet],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
+    r = fly_quietly(scenario, out)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "vehicle link lost" not in r.stdout + r.stderr
     texts = [m.text for _, m in read_tlog(out / "flight.tlog") if m.get_type() == "STATUSTEXT"]
