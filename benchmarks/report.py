@@ -181,8 +181,10 @@ SECTIONS = {
         "CPU: on two cores every datagram that wakes one of the seven processes preempts another, and a "
         "preempted process is sampled as busy where it stands, most often in the socket call whose wake-up "
         "preempted it. The second table is CPU time: each process's own from /proc over the same window, "
-        "split by the phases of its loop that the companion and the simulator count with "
-        "`HELIFORM_CPU_PHASES=1` (docs/groundstation.md). With `--profile-before DIR` (a checkout of an "
+        "split in the shares of the phases of its loop that the companion and the simulator count with "
+        "`HELIFORM_CPU_PHASES=1` (docs/groundstation.md) over the whole loop, the start gate's 2 s included; "
+        "then each process's wake-ups (it waited) and preemptions per step, all its threads counted. "
+        "With `--profile-before DIR` (a checkout of an "
         "older commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code "
         "follows (its CPU by /proc only, if it predates the phase count). The profiler's own sampling "
         "slows the flight; the CPU shares are what to read.",

@@ -25,11 +25,12 @@ A sampler's busy time is not CPU time: a process that is runnable but
 preempted (on two cores, every datagram that wakes one of seven processes
 preempts another) is sampled as busy where it stands, most often in the
 socket call whose wake-up preempted it. So the second table is CPU time:
-each process's own from /proc over the same window, split by the phases
-of its loop that the companion and the simulator count themselves when
-``HELIFORM_CPU_PHASES=1`` (their thread's CPU clock read at every switch
-of phase, ``companion.core.perf``), set here for the flight. A tree from
-before that count has the /proc totals only.
+each process's own from /proc over the same window, split in the shares
+of the phases of its loop that the companion and the simulator count
+themselves when ``HELIFORM_CPU_PHASES=1`` (their thread's CPU clock read
+at every switch of phase, ``companion.core.perf``), set here for the
+flight; those shares are over the whole loop, the start gate's couple of
+seconds included. A tree from before that count has the /proc totals only.
 """
 
 from __future__ import annotations
@@ -83,17 +84,24 @@ def kind(name: str) -> str:
 
 
 def usage(pid: int) -> tuple[float, int, int] | None:
-    """A live process's CPU seconds (user and system), and its voluntary
-    (it waited: each one a wake-up to come) and involuntary (it was
-    preempted) context switches, from /proc; None once it is gone."""
+    """A live process's CPU seconds (user and system, all its threads), and
+    its threads' voluntary (they waited: each one a wake-up to come) and
+    involuntary (preempted) context switches, from /proc; None once it is
+    gone or a zombie (it has ended; its parent has not reaped it yet)."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        status = Path(f"/proc/{pid}/status").read_text()
-    except (OSError, IndexError):
+        if fields[0] == "Z":
+            return None
+        woke = preempted = 0
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for line in (task / "status").read_text().splitlines():
+                if line.startswith("voluntary_ctxt_switches:"):
+                    woke += int(line.split()[1])
+                elif line.startswith("nonvoluntary_ctxt_switches:"):
+                    preempted += int(line.split()[1])
+    except (OSError, IndexError, ValueError):
         return None
-    switches = dict(line.split(":\t") for line in status.splitlines() if "ctxt_switches" in line)
-    cpu = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    return cpu, int(switches["voluntary_ctxt_switches"]), int(switches["nonvoluntary_ctxt_switches"])
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK"), woke, preempted
 
 
 def profile(scenario: Path, duration: float, rate: int, folder: Path, base_port: int, tree: Path = ROOT) -> dict:

@@ -313,14 +313,16 @@ class Simulator:
                 if on_step is not None:
                     on_step(self)
                 if self.log is not None and self.step_index % 100 == 0:
+                    left = self.perf.switch("log")
                     self.log.flush()
+                    self.perf.switch(left)
             for v in self.vehicles:
                 v.power_off()
-            self.perf.switch("end")
         finally:
             self._write_log()  # the last step's record: no telemetry follows it
             if self.log is not None:
                 self.log.flush()
+            self.perf.switch("end")
         return self.summary()
 
     def stop(self) -> None:

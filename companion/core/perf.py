@@ -1,4 +1,4 @@
-"""CPU time by phase of a process's loop, as PX4's perf counters count it.
+"""CPU time by phase of a process's loop.
 
 A sampling profiler counts a process as busy whenever it is on a stack
 outside a wait, also while it is runnable but preempted (on two cores, six
@@ -6,7 +6,8 @@ companions and a simulator preempt each other at every datagram that wakes
 one), so its busy time is not the CPU a phase costs. This clock reads the
 thread's own CPU time at every switch of phase and charges the difference
 to the phase it leaves: what each phase of a step costs, however the
-scheduler interleaved the processes.
+scheduler interleaved the processes. (PX4's perf counters time their
+phases by the wall clock, which a preempted thread's phase also runs on.)
 
 ``HELIFORM_CPU_PHASES=1`` turns it on in the companion and the simulator
 (their summaries then carry ``cpu_phases_s``); each switch costs one

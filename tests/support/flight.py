@@ -38,10 +38,13 @@ def free_block(size: int = 300) -> int:
     raise RuntimeError("no free port block")
 
 
-def fly_quietly(scenario: Path, out: Path, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+def fly_quietly(scenario: Path, out: Path, **env: str) -> subprocess.CompletedProcess:
     """``heliform-gcs fly SCENARIO --out OUT`` as a user runs it, without the
-    progress bar, plots or ground-station stream, on a free port block."""
+    progress bar, plots or ground-station stream, on a free port block;
+    ``env``: variables for it, beside the environment's without the CPU
+    phase count (on only where a test asks for it)."""
     quiet = ("--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block()))
+    env = {k: v for k, v in os.environ.items() if k != "HELIFORM_CPU_PHASES"} | env
     return subprocess.run(
         [PY, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), *quiet],
         cwd=ROOT,

@@ -4,7 +4,6 @@ split their loop's CPU time by phase, within the process's own CPU time."""
 from __future__ import annotations
 
 import json
-import os
 
 from support.flight import fly_quietly, write_scenario
 
@@ -25,7 +24,7 @@ def test_a_flight_with_cpu_phases_reports_them_per_process(tmp_path):
     }
     scenario = write_scenario(tmp_path / "s.yaml", vehicles, duration=2.0, formation=formation)
     out = tmp_path / "run"
-    r = fly_quietly(scenario, out, env=dict(os.environ, HELIFORM_CPU_PHASES="1"))
+    r = fly_quietly(scenario, out, HELIFORM_CPU_PHASES="1")
     assert r.returncode == 0, r.stdout + r.stderr
     for name, expected in (("companion1", COMPANION_PHASES - {"network in"}), ("companion2", COMPANION_PHASES)):
         summary = json.loads((out / f"{name}.json").read_text())
