@@ -128,6 +128,19 @@ _FAST_DECODE = {
         mavlink2.MAVLink_trajectory_representation_bezier_message,
         mavlink2.MAVLink_named_value_float_message,
         mavlink2.MAVLink_named_value_int_message,
+        # The rest of what a vehicle streams (10 Hz and 1 Hz), and the
+        # commands and texts: every frame of a flight's log is one of these.
+        mavlink2.MAVLink_global_position_int_message,
+        mavlink2.MAVLink_attitude_quaternion_message,
+        mavlink2.MAVLink_actuator_control_target_message,
+        mavlink2.MAVLink_sys_status_message,
+        mavlink2.MAVLink_system_time_message,
+        mavlink2.MAVLink_gps_global_origin_message,
+        mavlink2.MAVLink_home_position_message,
+        mavlink2.MAVLink_statustext_message,
+        mavlink2.MAVLink_timesync_message,
+        mavlink2.MAVLink_command_long_message,
+        mavlink2.MAVLink_command_ack_message,
     )
 }
 

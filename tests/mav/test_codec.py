@@ -45,6 +45,29 @@ def _messages(rng):
             1,
             100,
         ),
+        # What else a vehicle streams, and the commands and texts.
+        mav.MAVLink_global_position_int_message(
+            int(rng.integers(0, 2**31)),
+            *(int(v) for v in rng.integers(-(2**31), 2**31, 4)),
+            *(int(v) for v in rng.integers(-(2**15), 2**15, 3)),
+            35999,
+        ),
+        mav.MAVLink_attitude_quaternion_message(
+            int(rng.integers(0, 2**31)), *rng.normal(size=7), list(rng.normal(size=4))
+        ),
+        mav.MAVLink_actuator_control_target_message(int(rng.integers(0, 2**62)), 0, list(rng.normal(size=8))),
+        mav.MAVLink_sys_status_message(
+            47, 47, 47, 100, 16800, -1, int(rng.integers(-1, 101)), 5, 6, 0, 0, 0, 0, 1, 2, 3
+        ),
+        mav.MAVLink_system_time_message(int(rng.integers(0, 2**62)), int(rng.integers(0, 2**31))),
+        mav.MAVLink_gps_global_origin_message(473977420, 85455940, 488000, int(rng.integers(0, 2**62))),
+        mav.MAVLink_home_position_message(
+            1, 2, 3, *rng.normal(size=3), list(rng.normal(size=4)), *rng.normal(size=3), 7
+        ),
+        mav.MAVLink_statustext_message(4, b"companion 3: leader 1 lost, holding", 0, 0),
+        mav.MAVLink_statustext_message(6, b"x" * 50, 9, 2),  # all 50 chars
+        mav.MAVLink_timesync_message(int(rng.integers(-(2**62), 2**62)), int(rng.integers(0, 2**62))),
+        mav.MAVLink_command_ack_message(31010, 0, 0, 7, 255, 190),
     ]
 
 
