@@ -132,7 +132,10 @@ def test_a_leader_companion_gone_before_the_start_does_not_hold_the_gate(tmp_pat
                 break
             except TimeoutError:
                 continue
-        f.start_companion(2, [1, 2])
+        # The flight's duration, as heliform-gcs fly gives it: the companion
+        # ends with its vehicle's power-off, in the state the flight left it
+        # in, however long the machine takes to stop the processes after it.
+        f.start_companion(2, [1, 2], duration=2.0)
         _assign(f, 2, BEHIND)
         assert f.wait("sitl", timeout=300) == 0, f.log("sitl")
     finally:
