@@ -198,7 +198,7 @@ SECTIONS = {
         "(docs/campaigns.md); the gust is the same in every flight. The table is the campaign's own "
         "`summary.txt`, over the flights that ended well, with its wall time on the last line; the figure is "
         "its `distributions.png`. `python benchmarks/report.py --campaign DIR` takes both from a flown "
-        "campaign's folder (flying one takes most of an hour here); without it this section is kept as it was.",
+        "campaign's folder (flying one takes well over an hour here); without it this section is kept as it was.",
     ),
     "acados": (
         "The same OCP solved by acados (`python -m benchmarks.acados.compare`)",
@@ -224,8 +224,9 @@ of the same table.
 CAMPAIGN_FIGURE = DOC.parent / "campaign_paper100.png"
 
 
-def campaign_section(folder: Path) -> tuple[str, str]:
-    """(the table, the stamp) of a flown campaign's folder; its figure is
+def campaign_section(folder: Path, note: str | None = None) -> tuple[str, str]:
+    """(the table, the stamp) of a flown campaign's folder, with ``note``
+    (what else ran on the machine meanwhile) after the stamp; its figure is
     copied beside this document."""
     import shutil
 
@@ -237,6 +238,8 @@ def campaign_section(folder: Path) -> tuple[str, str]:
     shutil.copyfile(folder / "distributions.png", CAMPAIGN_FIGURE)
     wall = sum(e["wall_s"] for e in sessions)
     stamp_text = f"*Flown from {when} ({ran}) on {machine(load=False)}; {wall:.0f} s wall.*"
+    if note:
+        stamp_text += f" {note}"
     return f"{table}", stamp_text
 
 
@@ -262,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--out", default=str(DOC), help=f"the document to write (default {DOC.relative_to(ROOT)})")
     ap.add_argument("--campaign", metavar="DIR", help="a flown campaign's folder for the campaign section")
+    ap.add_argument("--campaign-note", metavar="TEXT", help="said after the campaign's stamp (e.g. what else ran)")
     args = ap.parse_args(argv)
     parts = [HEADER]
     kept = old_sections(Path(args.out))
@@ -274,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"running: {title}", file=sys.stderr)
             if key == "campaign":
-                out, when = campaign_section(Path(args.campaign))
+                out, when = campaign_section(Path(args.campaign), args.campaign_note)
                 figure = f"![The distributions over the campaign's flights]({CAMPAIGN_FIGURE.name})"
                 parts.append(
                     f"## {title}\n\n```sh\n{cmd}\n```\n\n{prose}\n\n{when}\n\n```text\n{out}\n```\n\n{figure}\n"
