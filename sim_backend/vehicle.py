@@ -110,14 +110,18 @@ class Streams:
         for name, hz in self.rates_hz.items():
             self.interval[name] = 1.0 / hz if hz > 0 else 0.0
             self.due[name] = 0.0
-        self._earliest = 0.0
-        self._on = [(n, iv) for n, iv in self.interval.items() if iv > 0]
+        self._reschedule()
 
     def set_interval(self, name: str, seconds: float) -> None:
         self.interval[name] = seconds
         self.due[name] = 0.0
+        self._reschedule()
+
+    def _reschedule(self) -> None:
+        """After a change of intervals: everything may be due, and the
+        streams that are on, in the order they were first set."""
         self._earliest = 0.0
-        self._on = [(n, iv) for n, iv in self.interval.items() if iv > 0]  # in the order they were first set
+        self._on = [(n, iv) for n, iv in self.interval.items() if iv > 0]
 
     def reset_default(self, name: str) -> None:
         hz = self.rates_hz.get(name, 0.0)
