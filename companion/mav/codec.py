@@ -36,6 +36,14 @@ mav = mavlink2
 
 
 _ENCODE_SPECS: dict[type, tuple] = {}
+# A vehicle's state datagram as SITLs and autopilots send it at the control
+# rate: ATTITUDE, then LOCAL_POSITION_NED, both MAVLink 2, unsigned, their
+# 28-byte payloads untrimmed (``Codec.state_pair``).
+STATE_PAIR_LEN = 80
+_STATE_VALUES = struct.Struct("<I6f")  # time_boot_ms and six floats: both messages' wire order
+_ATT_ID, _POS_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_ATT_EXTRA = bytes((mavlink2.MAVLink_attitude_message.crc_extra,))
+_POS_EXTRA = bytes((mavlink2.MAVLink_local_position_ned_message.crc_extra,))
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -249,6 +257,38 @@ class Codec:
             if m is not None:
                 out.append(m)
         return out
+
+    def state_pair(self, d: bytes, sysid: int) -> tuple | None:
+        """The 100 Hz state datagram of ``sysid``'s autopilot, without
+        message objects: ((time_boot_ms, roll, pitch, yaw, rollspeed,
+        pitchspeed, yawspeed), (time_boot_ms, x, y, z, vx, vy, vz)), the
+        values ``decode`` gives its ATTITUDE and LOCAL_POSITION_NED, and
+        counted as it counts them. None, with nothing counted, for any other
+        datagram (a trimmed payload, another sender, a bad CRC, signing on):
+        ``decode`` then decides. A differential test holds the two together.
+        A companion's vehicle sends little else, and its cost was half a
+        step's reading of the vehicle (the messages' objects)."""
+        if (
+            len(d) != STATE_PAIR_LEN
+            or self.signing is not None
+            or d[0] != 0xFD
+            or d[40] != 0xFD
+            or d[1] != 28
+            or d[41] != 28
+            or d[2]
+            or d[42]
+            or d[5] != sysid
+            or d[45] != sysid
+            or d[7] | d[8] << 8 | d[9] << 16 != _ATT_ID
+            or d[47] | d[48] << 8 | d[49] << 16 != _POS_ID
+            or _crc(d[1:38] + _ATT_EXTRA) != d[38] | d[39] << 8
+            or _crc(d[41:78] + _POS_EXTRA) != d[78] | d[79] << 8
+        ):
+            return None
+        c = self.counters
+        c["rx_datagrams"] += 1
+        c["rx_messages"] += 2
+        return _STATE_VALUES.unpack_from(d, 10), _STATE_VALUES.unpack_from(d, 50)
 
     def decode_frame(self, frame: bytes) -> Any | None:
         """One whole frame (its length fields agree with its size): the

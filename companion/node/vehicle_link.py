@@ -41,7 +41,7 @@ from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.core.params import HeliParams
 from companion.mav.actuators import attitude_target, input_to_controls
 from companion.mav.autopilots import AutopilotProfile, profile_of
-from companion.mav.codec import Codec, StreamDecoder, mav
+from companion.mav.codec import STATE_PAIR_LEN, Codec, StreamDecoder, mav
 from companion.mav.link import Link
 from companion.mav.protocol import odometry_to_state
 from companion.node.estimator import StateFilter
@@ -131,6 +131,15 @@ class VehicleLink:
         if self.addr is not None and addr != self.addr:  # the vehicle socket hears its vehicle only
             self.counters["rejected_not_vehicle"] += 1
             return False
+        if self._stream is None and len(data) == STATE_PAIR_LEN:
+            pair = self.codec.state_pair(data, self.sysid)
+            if pair is not None:  # the usual state datagram: the loop below's steps, without messages
+                (ms, *att), (pos_ms, *pv) = pair
+                self.link_wall = now
+                self._attitude(ms, att)
+                new = self._form(now)
+                self._position_ned(pos_ms, pv)
+                return self._form(now) or new
         msgs = self._stream.feed(data) if self._stream is not None else self.codec.decode(data)
         new = False
         for m in msgs:
@@ -187,21 +196,30 @@ class VehicleLink:
             self._pos = (ms, x[0:6].copy(), False)
             return
         ms = m.time_boot_ms
-        self._note_stamp(ms)
         if kind == "LOCAL_POSITION_NED":
-            if ms == self.last_ms:
-                self.repeated = True  # the simulator repeats a step it still waits for
-            self._pos = (ms, np.array([m.x, m.y, m.z, m.vx, m.vy, m.vz], dtype=float), False)
-            if self._att is not None and self._att[0] == ms:
-                self._paired = True
+            self._position_ned(ms, [m.x, m.y, m.z, m.vx, m.vy, m.vz])
         elif kind == "ATTITUDE":
-            self._att = (ms, np.array([m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
+            self._attitude(ms, [m.roll, m.pitch, m.yaw, m.rollspeed, m.pitchspeed, m.yawspeed])
         else:  # ATTITUDE_QUATERNION
             w, a, b, c = m.q1, m.q2, m.q3, m.q4
             roll = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
             pitch = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
             yaw = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
-            self._att = (ms, np.array([roll, pitch, yaw, m.rollspeed, m.pitchspeed, m.yawspeed], dtype=float))
+            self._attitude(ms, [roll, pitch, yaw, m.rollspeed, m.pitchspeed, m.yawspeed])
+
+    def _attitude(self, ms: int, values) -> None:
+        """ATTITUDE's stamp and [roll, pitch, yaw, p, q, r]."""
+        self._note_stamp(ms)
+        self._att = (ms, np.array(values, dtype=float))
+
+    def _position_ned(self, ms: int, values) -> None:
+        """LOCAL_POSITION_NED's stamp and [N, E, D, vN, vE, vD]."""
+        self._note_stamp(ms)
+        if ms == self.last_ms:
+            self.repeated = True  # the simulator repeats a step it still waits for
+        self._pos = (ms, np.array(values, dtype=float), False)
+        if self._att is not None and self._att[0] == ms:
+            self._paired = True
 
     def _note_stamp(self, ms: int) -> None:
         """A stamp far behind the last state's: the autopilot rebooted."""

@@ -10,7 +10,7 @@ import pytest
 
 from companion.config.fleet import CompanionFrame
 from companion.core.geodesy import GeoPoint, LocalFrame
-from companion.mav.codec import Codec, mav
+from companion.mav.codec import Codec, _crc, mav
 from companion.mav.protocol import euler_to_quaternion
 from companion.node.vehicle_link import VehicleLink
 
@@ -119,3 +119,94 @@ def test_a_reboot_is_a_new_clock_and_a_new_origin_not_a_lost_vehicle():
     assert vl.t == pytest.approx(12.0)
     assert vl.x[0] == pytest.approx(5.0, abs=0.02)  # the same place in the group frame
     assert math.isfinite(vl.x.sum())
+
+
+def _state_datagrams(rng: np.random.Generator, ap: Codec, other: Codec, n: int) -> list[bytes]:
+    """What a vehicle link may hear: mostly the usual ATTITUDE + LOCAL_POSITION_NED
+    pair of increasing stamps, and among them repeats, stamps gone back (a
+    reboot), stamps that differ within a pair, zero (trimmed) and non-finite
+    values, the pair the other way round, another system's frames, a flipped
+    byte, a lone half and stray bytes."""
+    out = []
+    ms = 1_000
+    for _ in range(n):
+        kind = rng.choice(12, p=[0.45, 0.06, 0.03, 0.06, 0.06, 0.05, 0.05, 0.05, 0.06, 0.05, 0.04, 0.04])
+        ms = ms + 10 if kind != 1 else ms  # kind 1: the same step again
+        if kind == 2:
+            ms = max(ms - 40_000, 0)  # far back: a reboot
+        att = list(rng.normal(0.0, 0.5, 6))
+        pos = list(rng.normal(0.0, 5.0, 6))
+        pos_ms = ms + 3 if kind == 3 else ms
+        if kind == 4:
+            att[5] = pos[5] = 0.0  # trailing zeros: MAVLink 2 trims them
+        if kind == 5:
+            pos[int(rng.integers(6))] = float(rng.choice([math.nan, math.inf]))
+        senders = [other if kind == 7 and rng.random() < 0.6 else ap for _ in range(2)]  # one, the other or both
+        a = senders[0].encode_values(mav.MAVLink_attitude_message, ms, *att)
+        p = senders[1].encode_values(mav.MAVLink_local_position_ned_message, pos_ms, *pos)
+        if kind == 6:
+            data = p + a
+        elif kind == 8 and rng.random() < 0.7:
+            buf = bytearray(a + p)
+            buf[int(rng.integers(len(buf)))] ^= 1 << int(rng.integers(8))
+            data = bytes(buf)
+        elif kind == 8:  # an incompatibility flag nobody knows, in one frame with a good CRC
+            half = int(rng.integers(2))
+            frame = bytearray((a, p)[half])
+            frame[2] = 2
+            extra = (mav.MAVLink_attitude_message, mav.MAVLink_local_position_ned_message)[half].crc_extra
+            frame[-2:] = _crc(bytes(frame[1:-2]) + bytes((extra,))).to_bytes(2, "little")
+            data = a + bytes(frame) if half else bytes(frame) + p
+        elif kind == 9:
+            data = a if rng.random() < 0.5 else p
+        elif kind == 10:
+            data = bytes(rng.integers(0, 256, 80, dtype=np.uint8))
+        elif kind == 11:
+            data = a + ap.encode_values(mav.MAVLink_local_position_ned_message, pos_ms, *pos)[:-1] + b"\x00"
+        else:
+            data = a + p
+        out.append(data)
+    return out
+
+
+def _link_state(vl: VehicleLink) -> dict:
+    """Everything the vehicle link keeps of what it heard, arrays as bytes."""
+
+    def plain(v):
+        if isinstance(v, np.ndarray):
+            return v.tobytes()
+        if isinstance(v, tuple):
+            return tuple(plain(e) for e in v)
+        return v
+
+    keep = ("x", "t", "t_us", "last_ms", "received", "link_wall", "repeated", "board_ms", "reboots")
+    keep += ("_att", "_pos", "_paired", "_waiting_ms", "_first_board_ms")
+    state = {k: plain(getattr(vl, k)) for k in keep}
+    return state | {"counters": dict(vl.counters), "codec": dict(vl.codec.counters)}
+
+
+FRAMES = [CompanionFrame("boot", "local", 1.0, 1.0), CompanionFrame("boot", "local", 0.5, 0.2)]
+
+
+@pytest.mark.parametrize("frame", FRAMES, ids=["raw", "filtered"])
+def test_the_usual_state_datagram_takes_a_shorter_way_to_the_same_state(rng, frame):
+    """The state pair read without message objects (``Codec.state_pair``)
+    against the general path (pymavlink-checked frame decoding, one message
+    at a time), datagram by datagram over 6,000 datagrams of every kind a
+    link may bring: the same states, stamps, flags and counters, bit for
+    bit, and the same answer to "a new state?"."""
+    fast, ap = _link(frame)
+    slow, _ = _link(frame)
+    slow.codec.state_pair = lambda data, sysid: None  # the general path only
+    other = Codec(8, 1)
+    taken = 0
+    for k, data in enumerate(_state_datagrams(rng, ap, other, 6_000)):
+        now = 0.01 * k
+        pair = fast.codec.state_pair(data, fast.sysid)
+        if pair is not None:
+            taken += 1
+            fast.codec.counters.subtract({"rx_datagrams": 1, "rx_messages": 2})  # counted once below
+        assert fast.receive(data, None, now) == slow.receive(data, None, now), k
+        assert _link_state(fast) == _link_state(slow), k
+    assert 2_000 < taken < 4_500  # both paths were walked, many times
+    assert fast.counters["vehicle_reboots"] > 0 and fast.codec.counters["bad_crc"] > 0
