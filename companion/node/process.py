@@ -173,6 +173,11 @@ class Companion:
         self._vehicle_fd = vehicle_link.fileno()
         self._sel.register(self._vehicle_fd, selectors.EVENT_READ, "vehicle")
         self._sel.register(net_sock, selectors.EVENT_READ, "net")
+        # The lockstep wait for leaders reads the network alone: with the
+        # vehicle's socket in its selector, a vehicle datagram left for later
+        # (a start gate's repeated t = 0 states) kept the wait spinning.
+        self._net_sel = selectors.DefaultSelector()
+        self._net_sel.register(net_sock, selectors.EVENT_READ, "net")
         self._stop = False
         self._duration_s: float | None = None
         # Lockstep's wait for leaders (``_leader_current``): what each leader
@@ -425,12 +430,11 @@ class Companion:
                 self._sel.register(fd, selectors.EVENT_READ, "vehicle")
             self._vehicle_fd = fd
         left = self.perf.switch("wait")
-        for key, _ in self._sel.select(timeout=max(timeout, 0.0)):
+        for key, _ in (self._net_sel if network_only else self._sel).select(timeout=max(timeout, 0.0)):
             now = time.monotonic()
             if key.data == "vehicle":
-                if not network_only:
-                    self.perf.switch("vehicle in")
-                    new_state |= self.vehicle.drain(now)
+                self.perf.switch("vehicle in")
+                new_state |= self.vehicle.drain(now)
             else:
                 self.perf.switch("network in")
                 for m, addr in self.net.drain(now):
@@ -617,6 +621,7 @@ class Companion:
 
     def close(self) -> None:
         self._sel.close()
+        self._net_sel.close()
         self.vehicle.link.close()
         self.net.sock.close()
 
