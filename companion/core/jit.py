@@ -48,6 +48,16 @@ def njit_exact(fn: Callable[..., Any]) -> Callable[..., Any]:
     return numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(fn)
 
 
+def njit_ieee(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """``njit`` with IEEE arithmetic as written (no fused multiply-adds, no
+    reassociation): for a kernel that stands in for numpy code and must give
+    its results to the bit (the virtual leader's forecast)."""
+    if not HAVE_NUMBA:
+        return fn
+    cache_dir()
+    return numba.njit(cache=True, error_model="numpy")(fn)
+
+
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     """Compile ``fn`` with numba (cached on disk) or return it unchanged.
 

@@ -15,8 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.core.jit import njit_ieee
 from companion.core.state import I_R, I_YAW, NX, POS, VEL
 from companion.core.target import quintic
+
+_LINE, _ARC = 0.0, 1.0
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,18 @@ class VirtualLeader:
                 arc_len = radius * abs(turn)
                 pieces.append(("arc", arc_len, (center, radius, a0, turn, p_in[2], p_out[2])))
         self._pieces = pieces
+        # The pieces as rows for the forecast's kernel: a line's (kind,
+        # length, start, direction), an arc's (kind, length, centre, radius,
+        # start angle, sense, heights).
+        table = np.zeros((max(len(pieces), 1), 9))
+        for j, (kind, length, data) in enumerate(pieces):
+            if kind == "line":
+                p0, d = data
+                table[j] = (_LINE, length, *p0, *d, 0.0)
+            else:
+                center, radius, a0, turn, z0, z1 = data
+                table[j] = (_ARC, length, center[0], center[1], radius, a0, 1.0 if turn > 0 else -1.0, z0, z1)
+        self._table = table
         self._length = sum(p[1] for p in pieces)
         self._start = w[0]
         self._lengths = np.array([p[1] for p in pieces])
@@ -153,8 +168,20 @@ class VirtualLeader:
         return self._start.copy(), np.array([1.0, 0.0, 0.0]), 0.0
 
     def states(self, times: np.ndarray) -> np.ndarray:
-        """``state`` at each time (n, 12), vectorized: the group leader's
-        forecast of its virtual leader over the horizon, every control step."""
+        """``state`` at each time (n, 12): the group leader's forecast of its
+        virtual leader over the horizon, every control step. One compiled
+        call (``_states_into``); ``states_numpy``'s results to the bit."""
+        times = np.asarray(times, dtype=float)
+        if self._length <= 0.0:
+            return self.states_numpy(times)
+        out = np.zeros((times.size, NX))
+        yaw = math.nan if self.spec.yaw_deg is None else math.radians(self.spec.yaw_deg)
+        _states_into(times.ravel(), self._t, self._s, self._speed, self._ends, self._begins, self._table, yaw, out)
+        return out
+
+    def states_numpy(self, times: np.ndarray) -> np.ndarray:
+        """``states`` in numpy's array operations (the reference its kernel
+        is tested against; what a path without length uses)."""
         times = np.asarray(times, dtype=float)
         out = np.zeros((times.size, NX))
         if self._length <= 0.0:
@@ -214,3 +241,72 @@ class VirtualLeader:
         else:
             x[I_YAW] = math.radians(self.spec.yaw_deg)
         return x
+
+
+@njit_ieee
+def _interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` for one x, step for step as numpy computes
+    it: NaN for NaN, the end values outside the grid and on its nodes, else
+    the interval's slope times the distance from its start plus the start's
+    value (from its end if that is not a number)."""
+    n = xp.shape[0]
+    if x != x:
+        return x
+    if x < xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1  # xp[lo] <= x < xp[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    if xp[lo] == x:
+        return fp[lo]
+    slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
+    v = slope * (x - xp[lo]) + fp[lo]
+    if v != v:
+        v = slope * (x - xp[lo + 1]) + fp[lo + 1]
+        if v != v and fp[lo] == fp[lo + 1]:
+            v = fp[lo]
+    return v
+
+
+@njit_ieee
+def _states_into(times, t_grid, s_grid, speeds, ends, begins, table, yaw, out):
+    """``VirtualLeader.states_numpy`` at each time into ``out`` (zeroed);
+    ``yaw`` NaN: the heading along the path."""
+    n_pieces = table.shape[0]
+    for i in range(times.shape[0]):
+        tau = times[i]
+        s = _interp(tau, t_grid, s_grid)
+        speed = _interp(tau, t_grid[1:], speeds)
+        k = 0  # searchsorted(ends, s, side="left"), clipped to the pieces
+        while k < n_pieces and ends[k] < s:
+            k += 1
+        k = min(k, n_pieces - 1)
+        row = table[k]
+        sj = min(max(s - begins[k], 0.0), row[1])
+        if row[0] == _LINE:
+            px, py, pz = row[2] + sj * row[5], row[3] + sj * row[6], row[4] + sj * row[7]
+            tx, ty, tz = row[5], row[6], row[7]
+            curv = 0.0
+        else:
+            length, cx, cy, radius, a0, sign, z0, z1 = row[1], row[2], row[3], row[4], row[5], row[6], row[7], row[8]
+            ang = a0 + sign * sj / radius
+            f = sj / length if length > 0 else 0.0
+            px, py, pz = cx + radius * math.cos(ang), cy + radius * math.sin(ang), z0 + f * (z1 - z0)
+            tx, ty = -sign * math.sin(ang), sign * math.cos(ang)
+            tz = (z1 - z0) / length if length > 0 else 0.0
+            norm = math.sqrt(tx * tx + ty * ty + tz * tz)
+            tx, ty, tz = tx / norm, ty / norm, tz / norm
+            curv = sign / radius
+        out[i, 0], out[i, 1], out[i, 2] = px, py, pz
+        out[i, 3], out[i, 4], out[i, 5] = tx * speed, ty * speed, tz * speed
+        if yaw != yaw:
+            out[i, I_YAW] = math.atan2(ty, tx)
+            out[i, I_R] = curv * speed * np.hypot(tx, ty)  # libm's, as numpy's (math.hypot rounds otherwise)
+        else:
+            out[i, I_YAW] = yaw

@@ -18,6 +18,7 @@ from companion.core.design import ControllerConfig, make_controller
 from companion.core.dynamics import hover_trim, rotation
 from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
+from companion.core.path import PathSpec, VirtualLeader
 from companion.core.plan import N_POINTS, Plan, plan_forecast, shared_plan
 from companion.core.prediction import constant_velocity_forecast
 from companion.core.state import NX
@@ -39,6 +40,8 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
     x[2] = -10.0
     rotation(0.1, 0.2, 0.3)
     hover_trim(params)
+    # The group leader's forecast of its path (a line, a corner, a line).
+    VirtualLeader(PathSpec(((0.0, 0.0, -10.0), (20.0, 0.0, -10.0), (20.0, 20.0, -10.0)))).states(np.arange(3.0))
     for scheme, desired, n_leaders in (
         (TRACK, (0.0, 0.0, 0.0, 0.0), 1),
         (L_ALPHA, (4.0, math.pi, 0.0, 0.0), 1),

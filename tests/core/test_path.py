@@ -57,3 +57,30 @@ def test_rounded_corner_is_a_circle_flown_at_yaw_rate_v_over_r():
     # The vectorized forecast and the single state agree.
     for k in (0, 700, 1000, 1500, 2000):
         assert np.allclose(xs[k], vl.state(times[k]), atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [
+        PathSpec(((0.0, 0.0, -10.0), (60.0, 0.0, -10.0), (60.0, 40.0, -10.0)), SPEED, 10.0, RAMP),
+        PathSpec(
+            ((0, 0, -10), (30, 0, -12), (30, 40, -8), (0, 40, -10), (5, 5, -10)), 3.0, 8.0, 4.0
+        ),  # climbs, turns both ways
+        PathSpec(((0, 0, -10), (30, 0, -12), (30, 40, -8)), SPEED, 10.0, RAMP, yaw_deg=30.0),  # a fixed heading
+        PathSpec(((0.0, 0.0, -10.0), (10.0, 0.0, -10.0)), SPEED, 0.0, 0.0),  # no ramp
+    ],
+    ids=["corner", "climbing-zigzag", "fixed-heading", "no-ramp"],
+)
+def test_the_compiled_forecast_is_numpys_to_the_bit(rng, spec):
+    """``states`` (one compiled call) against ``states_numpy`` (numpy's
+    interp, searchsorted, clip and vector arithmetic), over 2,000 horizons
+    from before the start to past the end, some holding the timing grid's
+    own nodes (np.interp's exact branch): every bit of every state equal,
+    so a flight flies the same numbers either way."""
+    vl = VirtualLeader(spec)
+    for k in range(2_000):
+        times = rng.uniform(-5.0, vl.duration_s + 10.0) + 0.05 * np.arange(21)
+        if k % 10 == 0:
+            times = np.concatenate([times, vl._t[rng.integers(0, len(vl._t), 5)], [vl._t[-1], vl._t[0]]])
+        fast, ref = vl.states(times), vl.states_numpy(times)
+        assert np.array_equal(fast.view(np.int64), ref.view(np.int64)), k
