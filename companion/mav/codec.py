@@ -44,6 +44,26 @@ _STATE_VALUES = struct.Struct("<I6f")  # time_boot_ms and six floats: both messa
 _ATT_ID, _POS_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 _ATT_EXTRA = bytes((mavlink2.MAVLink_attitude_message.crc_extra,))
 _POS_EXTRA = bytes((mavlink2.MAVLink_local_position_ned_message.crc_extra,))
+# A companion's state datagram: ODOMETRY, and when it shares a plan its
+# TRAJECTORY_REPRESENTATION_BEZIER (``Codec.peer_state``), untrimmed (their
+# last fields, quality and valid_points, are never zero when sent).
+_ODO, _BEZ = mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_trajectory_representation_bezier_message
+_ODO_LEN, _BEZ_LEN = 12 + _ODO.unpacker.size, 12 + _BEZ.unpacker.size
+_ODO_EXTRA, _BEZ_EXTRA = bytes((_ODO.crc_extra,)), bytes((_BEZ.crc_extra,))
+
+
+def _picker(cls: type, names: tuple[str, ...]):
+    """The named fields out of ``cls``'s unpacked wire tuple, in the order
+    asked: a scalar's value, an array's as a tuple."""
+    where = {name: (a, n) for name, a, n, _ in _decode_plan(cls)[3]}
+    spans = [where[name] for name in names]
+
+    def pick(t: tuple) -> tuple:
+        return tuple(t[a] if n == 1 else t[a : a + n] for a, n in spans)
+
+    return pick
+
+
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -151,6 +171,14 @@ _FAST_DECODE = {
         mavlink2.MAVLink_command_ack_message,
     )
 }
+
+# What a companion's state datagram is read for (``Codec.peer_state``): the
+# arguments of protocol.state_from_odometry after the stamp, and of
+# protocol.plan_from_bezier.
+ODOMETRY_FIELDS = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed")
+ODOMETRY_FIELDS += ("child_frame_id",)
+BEZIER_FIELDS = ("time_usec", "valid_points", "pos_x", "pos_y", "pos_z", "delta", "pos_yaw")
+_PICK_ODO, _PICK_BEZ = _picker(_ODO, ODOMETRY_FIELDS), _picker(_BEZ, BEZIER_FIELDS)
 
 
 # Every reason a Codec drops a frame, as counter keys.
@@ -289,6 +317,44 @@ class Codec:
         c["rx_datagrams"] += 1
         c["rx_messages"] += 2
         return _STATE_VALUES.unpack_from(d, 10), _STATE_VALUES.unpack_from(d, 50)
+
+    def peer_state(self, d: bytes) -> tuple | None:
+        """A companion's state datagram, without message objects: (sysid,
+        compid, ODOMETRY's values, its plan's or None), the values as
+        ``ODOMETRY_FIELDS`` and ``BEZIER_FIELDS`` name them, and counted as
+        ``decode`` counts them. None, with nothing counted, for
+        any other datagram (a trimmed payload, two senders, a bad CRC,
+        signing on): ``decode`` then decides. A differential test holds
+        the two together."""
+        n = len(d)
+        if (n != _ODO_LEN and n != _ODO_LEN + _BEZ_LEN) or self.signing is not None:
+            return None
+        e = _ODO_LEN
+        if (
+            d[0] != 0xFD
+            or d[1] != e - 12
+            or d[2]
+            or d[7] | d[8] << 8 | d[9] << 16 != _ODO.id
+            or _crc(d[1 : e - 2] + _ODO_EXTRA) != d[e - 2] | d[e - 1] << 8
+        ):
+            return None
+        plan = None
+        if n > e:
+            if (
+                d[e] != 0xFD
+                or d[e + 1] != _BEZ_LEN - 12
+                or d[e + 2]
+                or d[e + 5] != d[5]
+                or d[e + 6] != d[6]
+                or d[e + 7] | d[e + 8] << 8 | d[e + 9] << 16 != _BEZ.id
+                or _crc(d[e + 1 : n - 2] + _BEZ_EXTRA) != d[n - 2] | d[n - 1] << 8
+            ):
+                return None
+            plan = _PICK_BEZ(_BEZ.unpacker.unpack_from(d, e + 10))
+        c = self.counters
+        c["rx_datagrams"] += 1
+        c["rx_messages"] += 1 if plan is None else 2
+        return d[5], d[6], _PICK_ODO(_ODO.unpacker.unpack_from(d, 10)), plan
 
     def decode_frame(self, frame: bytes) -> Any | None:
         """One whole frame (its length fields agree with its size): the

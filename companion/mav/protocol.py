@@ -192,11 +192,17 @@ MAX_RATE_RPS = 100.0
 
 def odometry_to_state(m) -> np.ndarray | None:
     """ODOMETRY (NED pose, body twist) -> the 12-state; None if the values
-    cannot be a helicopter's (non-finite, absurd, not a unit quaternion).
-    Plain comparisons, no generators: every leader's state, every step."""
-    px, py, pz, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
-    p, q, r = m.rollspeed, m.pitchspeed, m.yawspeed
-    w, a, b, c = m.q
+    cannot be a helicopter's (non-finite, absurd, not a unit quaternion)."""
+    return state_from_odometry(
+        m.x, m.y, m.z, m.q, m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed, m.child_frame_id
+    )
+
+
+def state_from_odometry(px, py, pz, quat, vx, vy, vz, p, q, r, child_frame_id) -> np.ndarray | None:
+    """``odometry_to_state`` of ODOMETRY's values (in its constructor's
+    order, covariances left out). Plain comparisons, no generators: every
+    leader's state, every step."""
+    w, a, b, c = quat
     f = math.isfinite
     finite = f(px) and f(py) and f(pz) and f(vx) and f(vy) and f(vz) and f(p) and f(q) and f(r)
     if not (finite and f(w) and f(a) and f(b) and f(c)):
@@ -210,7 +216,7 @@ def odometry_to_state(m) -> np.ndarray | None:
     roll = math.atan2(2 * (w * a + b * c), 1 - 2 * (a * a + b * b))
     pitch = math.asin(max(-1.0, min(1.0, 2 * (w * b - c * a))))
     yaw = math.atan2(2 * (w * c + a * b), 1 - 2 * (b * b + c * c))
-    if m.child_frame_id == mav.MAV_FRAME_BODY_FRD:
+    if child_frame_id == mav.MAV_FRAME_BODY_FRD:
         vx, vy, vz = (rotation(roll, pitch, yaw) @ np.array([vx, vy, vz])).tolist()
     return np.array([px, py, pz, vx, vy, vz, roll, pitch, yaw, p, q, r], dtype=float)
 
@@ -289,17 +295,25 @@ def bezier_to_plan(m, epoch_us: int = 0) -> Plan | None:
     ``time_usec - epoch_us``; None if it is not one heliform can fly against
     (another number of points, non-finite or absurd values: then the
     follower forecasts at constant velocity)."""
-    if m.valid_points != N_POINTS:
+    return plan_from_bezier(m.time_usec, m.valid_points, m.pos_x, m.pos_y, m.pos_z, m.delta, m.pos_yaw, epoch_us)
+
+
+def plan_from_bezier(time_usec, valid_points, pos_x, pos_y, pos_z, delta, pos_yaw, epoch_us: int = 0) -> Plan | None:
+    """``bezier_to_plan`` of TRAJECTORY_REPRESENTATION_BEZIER's values (in
+    its constructor's order)."""
+    if valid_points != N_POINTS:
         return None
-    duration = m.delta[N_POINTS - 1]
+    duration = delta[N_POINTS - 1]
     if not (math.isfinite(duration) and 0.0 < duration <= MAX_PLAN_S):
         return None
-    points = np.array((m.pos_x, m.pos_y, m.pos_z, m.pos_yaw), dtype=float).T
-    if not np.isfinite(points).all():
+    xyz, yaw = (*pos_x, *pos_y, *pos_z), pos_yaw
+    # Plain comparisons (numpy's reductions cost tens of microseconds a call
+    # in a loop whose caches the other processes have emptied). A NaN fails
+    # every one of them.
+    if not (all(abs(v) <= MAX_POSITION_M for v in xyz) and all(abs(v) <= 1e3 for v in yaw)):
         return None
-    if np.abs(points[:, 0:3]).max() > MAX_POSITION_M or np.abs(points[:, 3]).max() > 1e3:
-        return None
-    return Plan.checked((int(m.time_usec) - epoch_us) * 1e-6, float(duration), np.ascontiguousarray(points))
+    points = np.array((pos_x, pos_y, pos_z, yaw), dtype=float).T
+    return Plan.checked((int(time_usec) - epoch_us) * 1e-6, float(duration), np.ascontiguousarray(points))
 
 
 def role_to_command(role: Role, target_sysid: int) -> object:

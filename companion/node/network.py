@@ -31,6 +31,8 @@ from companion.mav.protocol import (
     bezier_values,
     odometry_to_state,
     odometry_values,
+    plan_from_bezier,
+    state_from_odometry,
 )
 from companion.node.control_step import LeaderData
 
@@ -172,6 +174,36 @@ class FormationNetwork:
 
     # ------------------------------------------------------------ receiving
 
+    def _peer_state(self, src: int, time_usec: int, x: np.ndarray | None) -> bool:
+        """A peer's ODOMETRY as a state (None: refused, counted); True if used."""
+        if x is None:
+            self.counters["rejected_peer_state"] += 1
+            return False
+        prev = self.peers.get(src)
+        t_us = int(time_usec) - self.epoch_us
+        if prev is None or t_us > prev.t_us:
+            self.peers[src] = LeaderData(t_us, x)
+        self.known.add(src)
+        return True
+
+    def _peer_plan(self, src: int, plan: Plan | None) -> bool:
+        """A peer's shared plan (None: refused, counted); True if used."""
+        if plan is None:
+            self.counters["rejected_peer_plan"] += 1
+            return False
+        prev_plan = self.plans.get(src)
+        if prev_plan is None or plan.t_s > prev_plan.t_s:
+            self.plans[src] = plan
+        return True
+
+    def _heard(self, src: int, compid: int, addr: tuple[str, int], now: float) -> None:
+        """A peer's address is learnt from a frame that was used, not from any valid one."""
+        if compid == COMPANION_COMPID and src != self.sysid:
+            self.peer_heard[src] = now
+            if src not in self.peer_addr:
+                self.peer_addr[src] = addr
+                self.next_subscribe = 0.0
+
     def drain(self, now: float) -> list[tuple[object, tuple[str, int]]]:
         """Every datagram waiting on the socket; returns what ``receive`` returns."""
         out = []
@@ -192,35 +224,28 @@ class FormationNetwork:
         of the commands for this companion that the network does not answer
         itself, for the caller."""
         out = []
+        fast = self.codec.peer_state(data)
+        if fast is not None:  # a peer's usual state datagram: the loop's steps, without messages
+            src, compid, (time_usec, *odometry), plan = fast
+            if src != self.sysid:
+                if self._peer_state(src, time_usec, state_from_odometry(*odometry)):
+                    self._heard(src, compid, addr, now)
+                if plan is not None and self._peer_plan(src, plan_from_bezier(*plan, self.epoch_us)):
+                    self._heard(src, compid, addr, now)
+            return out
         for m in self.codec.decode(data):
             src = m.get_srcSystem()
             kind = m.get_type()
             if kind == "ODOMETRY":
-                if src == self.sysid:
+                if src == self.sysid or not self._peer_state(src, m.time_usec, odometry_to_state(m)):
                     continue
-                x = odometry_to_state(m)
-                if x is None:
-                    self.counters["rejected_peer_state"] += 1
-                    continue
-                prev = self.peers.get(src)
-                t_us = int(m.time_usec) - self.epoch_us
-                if prev is None or t_us > prev.t_us:
-                    self.peers[src] = LeaderData(t_us, x)
-                self.known.add(src)
-            elif kind == "TRAJECTORY_REPRESENTATION_BEZIER" and src != self.sysid:
-                plan = bezier_to_plan(m, self.epoch_us)
-                if plan is None:
-                    self.counters["rejected_peer_plan"] += 1
-                    continue
-                prev_plan = self.plans.get(src)
-                if prev_plan is None or plan.t_s > prev_plan.t_s:
-                    self.plans[src] = plan
-            # A peer's address is learnt from a frame that was used, not from any valid one.
-            if m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
-                self.peer_heard[src] = now
-                if src not in self.peer_addr:
-                    self.peer_addr[src] = addr
-                    self.next_subscribe = 0.0
+            elif (
+                kind == "TRAJECTORY_REPRESENTATION_BEZIER"
+                and src != self.sysid
+                and not self._peer_plan(src, bezier_to_plan(m, self.epoch_us))
+            ):
+                continue
+            self._heard(src, m.get_srcComponent(), addr, now)
             if kind == "COMMAND_LONG":
                 if m.command == ROLE_COMMAND:
                     self.ground_station(addr, now)

@@ -341,7 +341,9 @@ class VehicleLink:
         else:
             t_us, t = ms * 1000, ms / 1000.0
         x = np.concatenate([pv, att])
-        if not np.isfinite(x).all():  # np.all() costs several times more on 12 values
+        # Not np.isfinite(x).all(): numpy's reductions cost tens of microseconds
+        # a call when the other processes have emptied the caches.
+        if not all(map(math.isfinite, x.tolist())):
             self.counters["rejected_state"] += 1
             return False
         if self.filter is not None:

@@ -103,13 +103,17 @@ def test_plan_survives_the_bezier_round_trip_on_the_group_clock():
     np.testing.assert_allclose(got.points, plan.points, rtol=F32, atol=1e-4)
 
 
-@pytest.mark.parametrize("bad", ["points", "nan", "far", "yaw", "duration", "zero_duration"])
+@pytest.mark.parametrize("bad", ["points", "nan", "inf", "far", "yaw", "yaw_nan", "duration", "zero_duration"])
 def test_implausible_plans_are_refused(bad):
     m = plan_to_bezier(Plan(0.0, 1.0, np.zeros((N_POINTS, 4))), 0)
     if bad == "points":
         m.valid_points = 4
     elif bad == "nan":
         m.pos_y = [0.0, math.nan, 0.0, 0.0, 0.0]
+    elif bad == "inf":
+        m.pos_x = [0.0, 0.0, 0.0, -math.inf, 0.0]
+    elif bad == "yaw_nan":
+        m.pos_yaw = [0.0, 0.0, 0.0, 0.0, math.nan]
     elif bad == "far":
         m.pos_z = [0.0, 0.0, 0.0, 0.0, 1e6]
     elif bad == "yaw":
