@@ -280,29 +280,45 @@ class SimVehicle:
 
     def handle(self, data: bytes, addr: tuple[str, int], t: float) -> None:
         """One datagram from ``addr``; anything invalid is counted, never raised."""
+        fast = self.codec.actuator_command(data)
+        if fast is not None:  # a rotor command, every step: the loop's steps, without a message
+            src, comp, values = fast
+            self._heard(src, comp, addr, t)
+            self._guarded("SET_ACTUATOR_CONTROL_TARGET", self._actuator_values, *values, t)
+            return
         for msg in self.codec.decode(data):
-            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
-                # Liveness, on the wall clock: a companion still loading its
-                # kernels or waiting for its leaders sends heartbeats, and the
-                # lockstep waits for it as long as it does.
-                self.companion_heard = time.monotonic()
-                if msg.get_type() == "HEARTBEAT":
-                    self.companion_booting = msg.system_status == mav.MAV_STATE_BOOT
-            if addr not in self._out_addrs:
-                if addr not in self.peers and len(self.peers) >= MAX_PEERS:
-                    oldest = min(self.peers, key=self.peers.__getitem__)
-                    del self.peers[oldest]
-                self.peers[addr] = t
-            try:
-                self._dispatch(msg, addr, t)
-            except (ValueError, TypeError, OverflowError):
-                self.counters["rejected_fields"] += 1  # a valid frame with unusable values
-            except Exception:
-                self.counters["internal_errors"] += 1
-                kind = msg.get_type()
-                if kind not in _REPORTED:
-                    _REPORTED.add(kind)
-                    traceback.print_exc()
+            self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr, t)
+            if msg.get_type() == "HEARTBEAT" and self._from_companion(msg.get_srcSystem(), msg.get_srcComponent()):
+                self.companion_booting = msg.system_status == mav.MAV_STATE_BOOT
+            self._guarded(msg.get_type(), self._dispatch, msg, addr, t)
+
+    def _from_companion(self, src: int, comp: int) -> bool:
+        return src == self.sysid and comp == COMPANION_COMPID
+
+    def _heard(self, src: int, comp: int, addr: tuple[str, int], t: float) -> None:
+        """A valid frame from ``addr``: a peer to stream to; its companion's liveness."""
+        if self._from_companion(src, comp):
+            # Liveness, on the wall clock: a companion still loading its
+            # kernels or waiting for its leaders sends heartbeats, and the
+            # lockstep waits for it as long as it does.
+            self.companion_heard = time.monotonic()
+        if addr not in self._out_addrs:
+            if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+                oldest = min(self.peers, key=self.peers.__getitem__)
+                del self.peers[oldest]
+            self.peers[addr] = t
+
+    def _guarded(self, kind: str, handler, *args) -> None:
+        """``handler(*args)`` for a message of ``kind``; what it raises is counted, never raised."""
+        try:
+            handler(*args)
+        except (ValueError, TypeError, OverflowError):
+            self.counters["rejected_fields"] += 1  # a valid frame with unusable values
+        except Exception:
+            self.counters["internal_errors"] += 1
+            if kind not in _REPORTED:
+                _REPORTED.add(kind)
+                traceback.print_exc()
 
     def _dispatch(self, msg, addr: tuple[str, int], t: float) -> None:
         kind = msg.get_type()
@@ -361,13 +377,18 @@ class SimVehicle:
         return True
 
     def _actuators(self, msg, t: float) -> None:
-        if msg.target_system != self.sysid or msg.target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
+        self._actuator_values(msg.time_usec, msg.group_mlx, msg.target_system, msg.target_component, msg.controls, t)
+
+    def _actuator_values(
+        self, time_usec: int, group_mlx: int, target_system: int, target_component: int, controls, t: float
+    ) -> None:
+        """SET_ACTUATOR_CONTROL_TARGET's values, arriving at simulated time t."""
+        if target_system != self.sysid or target_component not in (0, mav.MAV_COMP_ID_AUTOPILOT1):
             self.counters["wrong_target"] += 1
             return
-        if msg.group_mlx != 0:
+        if group_mlx != 0:
             self.counters["rejected_group"] += 1
             return
-        controls = msg.controls
         c0, c1, c2, c3 = controls[0], controls[1], controls[2], controls[3]
         isfinite = math.isfinite  # every vehicle, every step: no generators
         if not (isfinite(c0) and isfinite(c1) and isfinite(c2) and isfinite(c3)):
@@ -376,23 +397,23 @@ class SimVehicle:
         if abs(c0) > ABSURD_CONTROL or abs(c1) > ABSURD_CONTROL or abs(c2) > ABSURD_CONTROL or abs(c3) > ABSURD_CONTROL:
             self.counters["rejected_absurd"] += 1  # no controller means ten times full scale
             return
-        if msg.time_usec > self.boot_us(self.t) + MAX_STAMP_AHEAD_S * 1e6:
+        if time_usec > self.boot_us(self.t) + MAX_STAMP_AHEAD_S * 1e6:
             self.counters["rejected_stamp"] += 1  # would satisfy the lockstep wait for steps to come
             return
-        if msg.time_usec < self.command_stamp_us:
+        if time_usec < self.command_stamp_us:
             self.counters["stale_commands"] += 1  # reordered or duplicated on the way: the newer one stays
             return
         if not self.firmware.profile.accepts_actuator_controls:
             # As the firmware (no handler): ignored. The step counts as
             # answered, so that lockstep does not wait for a command that
             # can never come.
-            self.command_stamp_us = int(msg.time_usec)
+            self.command_stamp_us = int(time_usec)
             self.counters["ignored_actuator_controls"] += 1
             return
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1
-        self.command_stamp_us = int(msg.time_usec)
+        self.command_stamp_us = int(time_usec)
         self.counters["actuator_commands"] += 1
         self.world.command(self.index, u)
 

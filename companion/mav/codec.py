@@ -179,6 +179,10 @@ ODOMETRY_FIELDS = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed
 ODOMETRY_FIELDS += ("child_frame_id",)
 BEZIER_FIELDS = ("time_usec", "valid_points", "pos_x", "pos_y", "pos_z", "delta", "pos_yaw")
 _PICK_ODO, _PICK_BEZ = _picker(_ODO, ODOMETRY_FIELDS), _picker(_BEZ, BEZIER_FIELDS)
+# A companion's rotor command (``Codec.actuator_command``): its constructor's values.
+_ACT = mavlink2.MAVLink_set_actuator_control_target_message
+_ACT_LEN, _ACT_EXTRA = 12 + _ACT.unpacker.size, bytes((_ACT.crc_extra,))
+_PICK_ACT = _picker(_ACT, tuple(_ACT.fieldnames))
 
 
 # Every reason a Codec drops a frame, as counter keys.
@@ -355,6 +359,28 @@ class Codec:
         c["rx_datagrams"] += 1
         c["rx_messages"] += 1 if plan is None else 2
         return d[5], d[6], _PICK_ODO(_ODO.unpacker.unpack_from(d, 10)), plan
+
+    def actuator_command(self, d: bytes) -> tuple | None:
+        """A datagram of one SET_ACTUATOR_CONTROL_TARGET (a companion's
+        rotor command, every step), without its message object: (sysid,
+        compid, its constructor's values), counted as ``decode`` counts it.
+        None, with nothing counted, for any other datagram (a trimmed
+        payload, a bad CRC, signing on): ``decode`` then decides."""
+        if len(d) != _ACT_LEN or self.signing is not None:
+            return None
+        e = _ACT_LEN
+        if (
+            d[0] != 0xFD
+            or d[1] != e - 12
+            or d[2]
+            or d[7] | d[8] << 8 | d[9] << 16 != _ACT.id
+            or _crc(d[1 : e - 2] + _ACT_EXTRA) != d[e - 2] | d[e - 1] << 8
+        ):
+            return None
+        c = self.counters
+        c["rx_datagrams"] += 1
+        c["rx_messages"] += 1
+        return d[5], d[6], _PICK_ACT(_ACT.unpacker.unpack_from(d, 10))
 
     def decode_frame(self, frame: bytes) -> Any | None:
         """One whole frame (its length fields agree with its size): the
