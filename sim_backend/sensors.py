@@ -231,7 +231,13 @@ class Sensors:
             if dt > 0 and (h > 0 or vert > 0):
                 # First-order Gauss-Markov: stationary sd kept for any dt.
                 a = math.exp(-dt / nav.bias_tau_s)
-                v.bias = a * v.bias + self._bias_sd[i] * (math.sqrt(1.0 - a * a) * z[i, 3:6])
+                # In plain floats, each operation numpy's elementwise one (the
+                # same bits): numpy's calls on 3-vectors cost more than their
+                # arithmetic, every vehicle, every step.
+                b, sd, zi, c = v.bias.tolist(), self._bias_sd[i].tolist(), z[i, 3:6].tolist(), math.sqrt(1.0 - a * a)
+                v.bias = np.array(
+                    [a * b[0] + sd[0] * (c * zi[0]), a * b[1] + sd[1] * (c * zi[1]), a * b[2] + sd[2] * (c * zi[2])]
+                )
             s_link = t - (delay_s + jitter_s * jitter[i])
             s_link = max(s_link, v.last_sample_t + 1e-3) if v.last_sample_t > -math.inf else s_link
             s_link = min(s_link, t)
