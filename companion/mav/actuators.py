@@ -43,11 +43,15 @@ def controls_to_input(controls, params: HeliParams) -> tuple[np.ndarray, bool]:
 
 
 def input_to_controls(u: np.ndarray, params: HeliParams) -> np.ndarray:
-    """The inverse of ``controls_to_input`` (8 floats, unused ones 0).
-    Plain floats (each operation as numpy's elementwise one, bit for bit):
-    this runs every step."""
+    """The inverse of ``controls_to_input`` (8 floats, unused ones 0)."""
+    return np.array(controls_of(u, params))
+
+
+def controls_of(u, params: HeliParams) -> list[float]:
+    """``input_to_controls`` as a list: plain floats, each operation as
+    numpy's elementwise one (bit for bit), no array: every step."""
     lim = params.limits
-    out = np.zeros(8)
+    out = [0.0] * 8
     for j, k, (lo, hi) in (
         (0, 0, lim.roll_moment_nm),
         (1, 1, lim.pitch_moment_nm),

@@ -39,7 +39,7 @@ import numpy as np
 from companion.config.fleet import IDEAL, CompanionFrame
 from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.core.params import HeliParams
-from companion.mav.actuators import attitude_target, input_to_controls
+from companion.mav.actuators import attitude_target, controls_of
 from companion.mav.autopilots import AutopilotProfile, profile_of
 from companion.mav.codec import STATE_PAIR_LEN, Codec, StreamDecoder, mav
 from companion.mav.link import Link
@@ -393,7 +393,7 @@ class VehicleLink:
 
     def command(self, u: np.ndarray, stamp_ms: int, params: HeliParams) -> None:
         """SET_ACTUATOR_CONTROL_TARGET for step ``stamp_ms`` (docs/actuators.md)."""
-        controls = input_to_controls(u, params).tolist()
+        controls = controls_of(u, params)
         values = (stamp_ms * 1000, 0, self.sysid, 1, controls)
         self._set_point(stamp_ms, mav.MAVLink_set_actuator_control_target_message, values)
         self.counters["commands"] += 1
