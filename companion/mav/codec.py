@@ -52,6 +52,19 @@ _ODO_LEN, _BEZ_LEN = 12 + _ODO.unpacker.size, 12 + _BEZ.unpacker.size
 _ODO_EXTRA, _BEZ_EXTRA = bytes((_ODO.crc_extra,)), bytes((_BEZ.crc_extra,))
 
 
+def _plain_frame(d: bytes, at: int, length: int, msgid: int, crc_extra: bytes) -> bool:
+    """Whether ``d[at:at + length]`` is an unsigned MAVLink 2 frame of
+    ``msgid`` whose payload fills it (untrimmed) and whose CRC holds."""
+    end = at + length
+    return (
+        d[at] == 0xFD
+        and d[at + 1] == length - 12
+        and not d[at + 2]
+        and d[at + 7] | d[at + 8] << 8 | d[at + 9] << 16 == msgid
+        and _crc(d[at + 1 : end - 2] + crc_extra) == d[end - 2] | d[end - 1] << 8
+    )
+
+
 def _picker(cls: type, names: tuple[str, ...]):
     """The named fields out of ``cls``'s unpacked wire tuple, in the order
     asked: a scalar's value, an array's as a tuple."""
@@ -303,61 +316,32 @@ class Codec:
         if (
             len(d) != STATE_PAIR_LEN
             or self.signing is not None
-            or d[0] != 0xFD
-            or d[40] != 0xFD
-            or d[1] != 28
-            or d[41] != 28
-            or d[2]
-            or d[42]
             or d[5] != sysid
             or d[45] != sysid
-            or d[7] | d[8] << 8 | d[9] << 16 != _ATT_ID
-            or d[47] | d[48] << 8 | d[49] << 16 != _POS_ID
-            or _crc(d[1:38] + _ATT_EXTRA) != d[38] | d[39] << 8
-            or _crc(d[41:78] + _POS_EXTRA) != d[78] | d[79] << 8
+            or not _plain_frame(d, 0, 40, _ATT_ID, _ATT_EXTRA)
+            or not _plain_frame(d, 40, 40, _POS_ID, _POS_EXTRA)
         ):
             return None
-        c = self.counters
-        c["rx_datagrams"] += 1
-        c["rx_messages"] += 2
+        self._count(1, 2)
         return _STATE_VALUES.unpack_from(d, 10), _STATE_VALUES.unpack_from(d, 50)
 
     def peer_state(self, d: bytes) -> tuple | None:
         """A companion's state datagram, without message objects: (sysid,
         compid, ODOMETRY's values, its plan's or None), the values as
         ``ODOMETRY_FIELDS`` and ``BEZIER_FIELDS`` name them, and counted as
-        ``decode`` counts them. None, with nothing counted, for
-        any other datagram (a trimmed payload, two senders, a bad CRC,
-        signing on): ``decode`` then decides. A differential test holds
-        the two together."""
-        n = len(d)
-        if (n != _ODO_LEN and n != _ODO_LEN + _BEZ_LEN) or self.signing is not None:
-            return None
-        e = _ODO_LEN
-        if (
-            d[0] != 0xFD
-            or d[1] != e - 12
-            or d[2]
-            or d[7] | d[8] << 8 | d[9] << 16 != _ODO.id
-            or _crc(d[1 : e - 2] + _ODO_EXTRA) != d[e - 2] | d[e - 1] << 8
-        ):
+        ``decode`` counts them. None, with nothing counted, for any other
+        datagram (a trimmed payload, two senders, a bad CRC, signing on):
+        ``decode`` then decides. A differential test holds the two
+        together."""
+        n, e = len(d), _ODO_LEN
+        if (n != e and n != e + _BEZ_LEN) or self.signing is not None or not _plain_frame(d, 0, e, _ODO.id, _ODO_EXTRA):
             return None
         plan = None
         if n > e:
-            if (
-                d[e] != 0xFD
-                or d[e + 1] != _BEZ_LEN - 12
-                or d[e + 2]
-                or d[e + 5] != d[5]
-                or d[e + 6] != d[6]
-                or d[e + 7] | d[e + 8] << 8 | d[e + 9] << 16 != _BEZ.id
-                or _crc(d[e + 1 : n - 2] + _BEZ_EXTRA) != d[n - 2] | d[n - 1] << 8
-            ):
+            if d[e + 5] != d[5] or d[e + 6] != d[6] or not _plain_frame(d, e, _BEZ_LEN, _BEZ.id, _BEZ_EXTRA):
                 return None
             plan = _PICK_BEZ(_BEZ.unpacker.unpack_from(d, e + 10))
-        c = self.counters
-        c["rx_datagrams"] += 1
-        c["rx_messages"] += 1 if plan is None else 2
+        self._count(1, 1 if plan is None else 2)
         return d[5], d[6], _PICK_ODO(_ODO.unpacker.unpack_from(d, 10)), plan
 
     def actuator_command(self, d: bytes) -> tuple | None:
@@ -366,21 +350,15 @@ class Codec:
         compid, its constructor's values), counted as ``decode`` counts it.
         None, with nothing counted, for any other datagram (a trimmed
         payload, a bad CRC, signing on): ``decode`` then decides."""
-        if len(d) != _ACT_LEN or self.signing is not None:
+        if len(d) != _ACT_LEN or self.signing is not None or not _plain_frame(d, 0, _ACT_LEN, _ACT.id, _ACT_EXTRA):
             return None
-        e = _ACT_LEN
-        if (
-            d[0] != 0xFD
-            or d[1] != e - 12
-            or d[2]
-            or d[7] | d[8] << 8 | d[9] << 16 != _ACT.id
-            or _crc(d[1 : e - 2] + _ACT_EXTRA) != d[e - 2] | d[e - 1] << 8
-        ):
-            return None
-        c = self.counters
-        c["rx_datagrams"] += 1
-        c["rx_messages"] += 1
+        self._count(1, 1)
         return d[5], d[6], _PICK_ACT(_ACT.unpacker.unpack_from(d, 10))
+
+    def _count(self, datagrams: int, messages: int) -> None:
+        c = self.counters
+        c["rx_datagrams"] += datagrams
+        c["rx_messages"] += messages
 
     def decode_frame(self, frame: bytes) -> Any | None:
         """One whole frame (its length fields agree with its size): the
