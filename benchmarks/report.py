@@ -187,7 +187,9 @@ SECTIONS = {
         "With `--profile-before DIR` (a checkout of an "
         "older commit, e.g. from `git worktree add --detach DIR COMMIT`) the same profile of that code "
         "follows (its CPU by /proc only, if it predates the phase count). The profiler's own sampling "
-        "slows the flight; the CPU shares are what to read.",
+        "slows the flight; the CPU shares are what to read. Each tree is profiled once, one after the "
+        "other, so the two trees' totals differ by the machine's drift as much as by their code: the "
+        "default flight's medians above, taking turns, are the before-and-after of the whole.",
     ),
     "campaign": (
         "A 100-seed campaign of the paper's scenario (`heliform-gcs campaign`)",

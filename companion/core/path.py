@@ -42,6 +42,8 @@ class PathSpec:
             raise ValueError(f"speed_mps must be > 0 (got {self.speed_mps})")
         if not (self.corner_radius_m >= 0 and self.ramp_s >= 0):
             raise ValueError("corner_radius_m and ramp_s must be >= 0")
+        if self.yaw_deg is not None and not math.isfinite(self.yaw_deg):
+            raise ValueError(f"yaw_deg must be a finite number of degrees, or left out (got {self.yaw_deg})")
 
 
 def _smoothstep(s: np.ndarray) -> np.ndarray:
@@ -170,13 +172,19 @@ class VirtualLeader:
     def states(self, times: np.ndarray) -> np.ndarray:
         """``state`` at each time (n, 12): the group leader's forecast of its
         virtual leader over the horizon, every control step. One compiled
-        call (``_states_into``); ``states_numpy``'s results to the bit."""
+        call (``_states_into``) for finite times, with ``states_numpy``'s
+        results to the bit where numpy's transcendental functions are libm's
+        (its SIMD ones, on some CPUs, may differ in the last bit); numpy's
+        for anything else."""
         times = np.asarray(times, dtype=float)
         if self._length <= 0.0:
             return self.states_numpy(times)
         out = np.zeros((times.size, NX))
-        yaw = math.nan if self.spec.yaw_deg is None else math.radians(self.spec.yaw_deg)
-        _states_into(times.ravel(), self._t, self._s, self._speed, self._ends, self._begins, self._table, yaw, out)
+        along = self.spec.yaw_deg is None
+        yaw = 0.0 if along else math.radians(self.spec.yaw_deg)
+        args = (self._t, self._s, self._speed, self._ends, self._begins, self._table, along, yaw, out)
+        if not _states_into(times.ravel(), *args):
+            return self.states_numpy(times)
         return out
 
     def states_numpy(self, times: np.ndarray) -> np.ndarray:
@@ -275,12 +283,15 @@ def _interp(x, xp, fp):
 
 
 @njit_ieee
-def _states_into(times, t_grid, s_grid, speeds, ends, begins, table, yaw, out):
-    """``VirtualLeader.states_numpy`` at each time into ``out`` (zeroed);
-    ``yaw`` NaN: the heading along the path."""
+def _states_into(times, t_grid, s_grid, speeds, ends, begins, table, along, yaw, out):
+    """``VirtualLeader.states_numpy`` at each time into ``out`` (zeroed),
+    heading ``along`` the path or at ``yaw``; False (``out`` unfinished) at
+    a time that is not finite, which numpy's functions take their own way."""
     n_pieces = table.shape[0]
     for i in range(times.shape[0]):
         tau = times[i]
+        if not math.isfinite(tau):
+            return False
         s = _interp(tau, t_grid, s_grid)
         speed = _interp(tau, t_grid[1:], speeds)
         k = 0  # searchsorted(ends, s, side="left"), clipped to the pieces
@@ -305,8 +316,9 @@ def _states_into(times, t_grid, s_grid, speeds, ends, begins, table, yaw, out):
             curv = sign / radius
         out[i, 0], out[i, 1], out[i, 2] = px, py, pz
         out[i, 3], out[i, 4], out[i, 5] = tx * speed, ty * speed, tz * speed
-        if yaw != yaw:
+        if along:
             out[i, I_YAW] = math.atan2(ty, tx)
             out[i, I_R] = curv * speed * np.hypot(tx, ty)  # libm's, as numpy's (math.hypot rounds otherwise)
         else:
             out[i, I_YAW] = yaw
+    return True

@@ -30,7 +30,8 @@ def warm_up(params: HeliParams, config: ControllerConfig, period: float) -> floa
     each scheme on a throwaway controller, and the kernels called directly
     around it (the formation outputs and errors, the leaders' forecast, the
     target's transition, the rotation the shared states use, the hover
-    trim, the rollout a leader shares, its fit and smoothing). numba caches
+    trim, the rollout a leader shares, its fit and smoothing, the group
+    leader's forecast of its path). numba caches
     each kernel on its own, and a kernel compiled only inlined into the
     update is still cold when called directly: left out, a companion
     compiled it at its first step, seconds in which it did not answer.

@@ -199,9 +199,9 @@ def odometry_to_state(m) -> np.ndarray | None:
 
 
 def state_from_odometry(px, py, pz, quat, vx, vy, vz, p, q, r, child_frame_id) -> np.ndarray | None:
-    """``odometry_to_state`` of ODOMETRY's values (in its constructor's
-    order, covariances left out). Plain comparisons, no generators: every
-    leader's state, every step."""
+    """``odometry_to_state`` of ODOMETRY's pose, twist and child frame (as
+    ``codec.ODOMETRY_FIELDS`` lists them after the stamp). Plain
+    comparisons, no generators: every leader's state, every step."""
     w, a, b, c = quat
     f = math.isfinite
     finite = f(px) and f(py) and f(pz) and f(vx) and f(vy) and f(vz) and f(p) and f(q) and f(r)

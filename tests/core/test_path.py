@@ -11,6 +11,9 @@ from companion.core.path import PathSpec, VirtualLeader
 from companion.core.state import I_R, I_YAW, POS, VEL
 
 SPEED, RAMP = 2.0, 5.0
+# numpy's float64 sin, cos and arctan2 are libm's unless its build dispatches
+# them to SIMD code (SVML, on CPUs with AVX-512).
+LIBM_TRANSCENDENTALS = not np._core._multiarray_umath.__cpu_features__.get("AVX512_SKX", False)
 
 
 def test_straight_leg_follows_the_ramped_speed_profile():
@@ -75,12 +78,39 @@ def test_the_compiled_forecast_is_numpys_to_the_bit(rng, spec):
     """``states`` (one compiled call) against ``states_numpy`` (numpy's
     interp, searchsorted, clip and vector arithmetic), over 2,000 horizons
     from before the start to past the end, some holding the timing grid's
-    own nodes (np.interp's exact branch): every bit of every state equal,
-    so a flight flies the same numbers either way."""
+    own nodes (np.interp's exact branch) or times that are not finite
+    (numpy's own way then): every bit of every state equal, so a flight
+    flies the same numbers either way. Where numpy's float64 transcendental
+    functions are SIMD ones (AVX-512 builds may use them) instead of libm's,
+    within 4 ulp."""
     vl = VirtualLeader(spec)
     for k in range(2_000):
         times = rng.uniform(-5.0, vl.duration_s + 10.0) + 0.05 * np.arange(21)
         if k % 10 == 0:
             times = np.concatenate([times, vl._t[rng.integers(0, len(vl._t), 5)], [vl._t[-1], vl._t[0]]])
+        if k % 100 == 1:
+            times[int(rng.integers(times.size))] = float(rng.choice([math.nan, math.inf, -math.inf]))
         fast, ref = vl.states(times), vl.states_numpy(times)
-        assert np.array_equal(fast.view(np.int64), ref.view(np.int64)), k
+        if LIBM_TRANSCENDENTALS:
+            assert np.array_equal(fast.view(np.int64), ref.view(np.int64)), k
+        else:
+            np.testing.assert_array_max_ulp(fast, ref, maxulp=4)
+
+
+def test_warm_up_compiles_the_path_forecast(params):
+    """The forecast's kernel is compiled (or loaded) before a flight, not at
+    a group leader's first step."""
+    from companion.core import path as path_module
+    from companion.core.design import ControllerConfig
+    from companion.core.jit import HAVE_NUMBA
+    from companion.core.warmup import warm_up
+
+    if not HAVE_NUMBA:
+        pytest.skip("without numba nothing is compiled")
+    warm_up(params, ControllerConfig(), 0.01)
+    assert path_module._states_into.signatures and path_module._interp.signatures
+
+
+def test_a_heading_that_is_no_number_is_refused():
+    with pytest.raises(ValueError, match="yaw_deg"):
+        PathSpec(((0.0, 0.0, -10.0), (10.0, 0.0, -10.0)), yaw_deg=math.nan)

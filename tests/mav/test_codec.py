@@ -164,3 +164,24 @@ def test_rejections_are_counted_by_reason():
     assert receiver.decode(frame)
     c = receiver.counters
     assert c["bad_crc"] == 1 and c["truncated"] == 1 and c["malformed"] == 1 and c["rx_messages"] == 1
+
+
+def test_the_short_ways_leave_signed_links_to_the_general_path():
+    """A codec that checks signatures reads every datagram the checked way:
+    the short ways of the per-step datagrams take none, even a valid one
+    (unsigned here, and so refused and counted by the general path)."""
+    from companion.mav.protocol import COMPANION_COMPID, odometry_values
+    from companion.mav.signing import Signing
+
+    ap, peer = Codec(7, 1), Codec(3, COMPANION_COMPID)
+    state = ap.encode_values(mav.MAVLink_attitude_message, 10, 0.1, 0.2, 0.3, 0.01, 0.02, 0.03)
+    state += ap.encode_values(mav.MAVLink_local_position_ned_message, 10, 1.0, 2.0, -10.0, 0.1, 0.2, 0.3)
+    x = np.array([1.0, 2.0, -10.0, 0.1, 0.2, 0.3, 0.01, 0.02, 0.3, 0.0, 0.0, 0.1])
+    odometry = peer.encode_values(mav.MAVLink_odometry_message, *odometry_values(x, 10_000))
+    command = peer.encode_values(mav.MAVLink_set_actuator_control_target_message, 10_000, 0, 7, 1, [0.1] * 8)
+    plain = Codec(7, 191)
+    assert plain.state_pair(state, 7) and plain.peer_state(odometry) and plain.actuator_command(command)
+    signed = Codec(7, 191, Signing(bytes(range(32))))
+    assert signed.state_pair(state, 7) is None and signed.peer_state(odometry) is None
+    assert signed.actuator_command(command) is None and signed.counters["rx_datagrams"] == 0
+    assert signed.decode(state) == [] and signed.counters["unsigned_rejected"] == 2

@@ -6,6 +6,7 @@ import math
 import socket
 
 import numpy as np
+from support.shortways import count_short_ways
 
 from companion.core.plan import N_POINTS, Plan
 from companion.mav.codec import Codec, _crc, mav
@@ -96,14 +97,12 @@ def test_a_peers_state_datagram_reads_the_same_without_message_objects(rng):
     try:
         fast, slow = (FormationNetwork(s, Codec(4, COMPANION_COMPID), 4, [], 0.01, EPOCH_US) for s in socks)
         slow.codec.peer_state = lambda data: None  # the general path only
-        taken = 0
+        taken = count_short_ways(fast.codec, "peer_state")
         for k, (data, addr) in enumerate(_datagrams(rng, 6_000)):
             now = 0.01 * k
-            probe = Codec(4, COMPANION_COMPID)
-            taken += probe.peer_state(data) is not None
             assert fast.receive(data, addr, now) == slow.receive(data, addr, now), k
             assert _state(fast) == _state(slow), k
-        assert 2_000 < taken < 5_000  # both paths, many times
+        assert 2_000 < len(taken) < 5_000  # the network took the short way, and the other, many times
         assert fast.counters["rejected_peer_state"] > 0 and fast.counters["rejected_peer_plan"] > 0
         assert fast.codec.counters["bad_crc"] > 0 and len(fast.peers) == 3
     finally:

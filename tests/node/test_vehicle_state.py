@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from support.shortways import count_short_ways, mavlink1_frames
 
 from companion.config.fleet import CompanionFrame
 from companion.core.geodesy import GeoPoint, LocalFrame
@@ -161,8 +162,12 @@ def _state_datagrams(rng: np.random.Generator, ap: Codec, other: Codec, n: int) 
             data = a if rng.random() < 0.5 else p
         elif kind == 10:
             data = bytes(rng.integers(0, 256, 80, dtype=np.uint8))
-        elif kind == 11:
+        elif kind == 11 and rng.random() < 0.5:
             data = a + ap.encode_values(mav.MAVLink_local_position_ned_message, pos_ms, *pos)[:-1] + b"\x00"
+        elif kind == 11:  # the pair in MAVLink 1 frames
+            data = mavlink1_frames(
+                7, 1, mav.MAVLink_attitude_message(ms, *att), mav.MAVLink_local_position_ned_message(pos_ms, *pos)
+            )
         else:
             data = a + p
         out.append(data)
@@ -198,15 +203,11 @@ def test_the_usual_state_datagram_takes_a_shorter_way_to_the_same_state(rng, fra
     fast, ap = _link(frame)
     slow, _ = _link(frame)
     slow.codec.state_pair = lambda data, sysid: None  # the general path only
+    taken = count_short_ways(fast.codec, "state_pair")
     other = Codec(8, 1)
-    taken = 0
     for k, data in enumerate(_state_datagrams(rng, ap, other, 6_000)):
         now = 0.01 * k
-        pair = fast.codec.state_pair(data, fast.sysid)
-        if pair is not None:
-            taken += 1
-            fast.codec.counters.subtract({"rx_datagrams": 1, "rx_messages": 2})  # counted once below
         assert fast.receive(data, None, now) == slow.receive(data, None, now), k
         assert _link_state(fast) == _link_state(slow), k
-    assert 2_000 < taken < 4_500  # both paths were walked, many times
+    assert 2_000 < len(taken) < 4_500  # the link took the short way, and the other, many times
     assert fast.counters["vehicle_reboots"] > 0 and fast.codec.counters["bad_crc"] > 0
