@@ -287,17 +287,16 @@ class SimVehicle:
             self._guarded("SET_ACTUATOR_CONTROL_TARGET", self._actuator_values, *values, t)
             return
         for msg in self.codec.decode(data):
-            self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr, t)
-            if msg.get_type() == "HEARTBEAT" and self._from_companion(msg.get_srcSystem(), msg.get_srcComponent()):
+            ours = self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr, t)
+            if ours and msg.get_type() == "HEARTBEAT":
                 self.companion_booting = msg.system_status == mav.MAV_STATE_BOOT
             self._guarded(msg.get_type(), self._dispatch, msg, addr, t)
 
-    def _from_companion(self, src: int, comp: int) -> bool:
-        return src == self.sysid and comp == COMPANION_COMPID
-
-    def _heard(self, src: int, comp: int, addr: tuple[str, int], t: float) -> None:
-        """A valid frame from ``addr``: a peer to stream to; its companion's liveness."""
-        if self._from_companion(src, comp):
+    def _heard(self, src: int, comp: int, addr: tuple[str, int], t: float) -> bool:
+        """A valid frame from ``addr``: a peer to stream to, and its
+        companion's liveness; True if it came from this vehicle's companion."""
+        ours = src == self.sysid and comp == COMPANION_COMPID
+        if ours:
             # Liveness, on the wall clock: a companion still loading its
             # kernels or waiting for its leaders sends heartbeats, and the
             # lockstep waits for it as long as it does.
@@ -307,6 +306,7 @@ class SimVehicle:
                 oldest = min(self.peers, key=self.peers.__getitem__)
                 del self.peers[oldest]
             self.peers[addr] = t
+        return ours
 
     def _guarded(self, kind: str, handler, *args) -> None:
         """``handler(*args)`` for a message of ``kind``; what it raises is counted, never raised."""

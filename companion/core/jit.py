@@ -28,34 +28,34 @@ if os.environ.get("HELIFORM_NO_NUMBA", "") not in ("1", "true", "yes"):
 FASTMATH = {"contract", "arcp", "reassoc", "nsz", "afn"}
 
 
+def _compile(fn: Callable[..., Any], **options: Any) -> Callable[..., Any]:
+    """``fn`` compiled with numba (cached on disk, ``error_model='numpy'``)
+    and ``options``, or ``fn`` itself without numba."""
+    if not HAVE_NUMBA:
+        return fn
+    cache_dir()
+    return numba.njit(cache=True, error_model="numpy", **options)(fn)
+
+
 def njit_inline(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``njit`` for the small per-node kernels of the residual: inlined into
     their callers at numba's IR level, so the hot loop pays no call overhead
     for passing a dozen array arguments per node."""
-    if not HAVE_NUMBA:
-        return fn
-    cache_dir()
-    return numba.njit(cache=True, error_model="numpy", fastmath=FASTMATH, inline="always")(fn)
+    return _compile(fn, fastmath=FASTMATH, inline="always")
 
 
 def njit_exact(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``njit`` without reassociation, for arithmetic whose order is the
     algorithm (the argument reduction of ``dynamics.sincos``). LLVM keeps the
     flags per instruction when it inlines the call."""
-    if not HAVE_NUMBA:
-        return fn
-    cache_dir()
-    return numba.njit(cache=True, error_model="numpy", fastmath={"contract"})(fn)
+    return _compile(fn, fastmath={"contract"})
 
 
 def njit_ieee(fn: Callable[..., Any]) -> Callable[..., Any]:
     """``njit`` with IEEE arithmetic as written (no fused multiply-adds, no
     reassociation): for a kernel that stands in for numpy code and must give
     its results to the bit (the virtual leader's forecast)."""
-    if not HAVE_NUMBA:
-        return fn
-    cache_dir()
-    return numba.njit(cache=True, error_model="numpy")(fn)
+    return _compile(fn)
 
 
 def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -66,10 +66,7 @@ def njit(fn: Callable[..., Any]) -> Callable[..., Any]:
     ``error_model='numpy'`` makes a division by zero give inf/nan instead of
     raising, exactly like the numpy fallback; the callers test finiteness.
     """
-    if not HAVE_NUMBA:
-        return fn
-    cache_dir()
-    return numba.njit(cache=True, error_model="numpy", fastmath=FASTMATH)(fn)
+    return _compile(fn, fastmath=FASTMATH)
 
 
 def _writable(path: Path) -> bool:

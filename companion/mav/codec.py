@@ -36,47 +36,6 @@ mav = mavlink2
 
 
 _ENCODE_SPECS: dict[type, tuple] = {}
-# A vehicle's state datagram as SITLs and autopilots send it at the control
-# rate: ATTITUDE, then LOCAL_POSITION_NED, both MAVLink 2, unsigned, their
-# 28-byte payloads untrimmed (``Codec.state_pair``).
-STATE_PAIR_LEN = 80
-_STATE_VALUES = struct.Struct("<I6f")  # time_boot_ms and six floats: both messages' wire order
-_ATT_ID, _POS_ID = mavlink2.MAVLINK_MSG_ID_ATTITUDE, mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-_ATT_EXTRA = bytes((mavlink2.MAVLink_attitude_message.crc_extra,))
-_POS_EXTRA = bytes((mavlink2.MAVLink_local_position_ned_message.crc_extra,))
-# A companion's state datagram: ODOMETRY, and when it shares a plan its
-# TRAJECTORY_REPRESENTATION_BEZIER (``Codec.peer_state``), untrimmed (their
-# last fields, quality and valid_points, are never zero when sent).
-_ODO, _BEZ = mavlink2.MAVLink_odometry_message, mavlink2.MAVLink_trajectory_representation_bezier_message
-_ODO_LEN, _BEZ_LEN = 12 + _ODO.unpacker.size, 12 + _BEZ.unpacker.size
-_ODO_EXTRA, _BEZ_EXTRA = bytes((_ODO.crc_extra,)), bytes((_BEZ.crc_extra,))
-
-
-def _plain_frame(d: bytes, at: int, length: int, msgid: int, crc_extra: bytes) -> bool:
-    """Whether ``d[at:at + length]`` is an unsigned MAVLink 2 frame of
-    ``msgid`` whose payload fills it (untrimmed) and whose CRC holds."""
-    end = at + length
-    return (
-        d[at] == 0xFD
-        and d[at + 1] == length - 12
-        and not d[at + 2]
-        and d[at + 7] | d[at + 8] << 8 | d[at + 9] << 16 == msgid
-        and _crc(d[at + 1 : end - 2] + crc_extra) == d[end - 2] | d[end - 1] << 8
-    )
-
-
-def _picker(cls: type, names: tuple[str, ...]):
-    """The named fields out of ``cls``'s unpacked wire tuple, in the order
-    asked: a scalar's value, an array's as a tuple."""
-    where = {name: (a, n) for name, a, n, _ in _decode_plan(cls)[3]}
-    spans = [where[name] for name in names]
-
-    def pick(t: tuple) -> tuple:
-        return tuple(t[a] if n == 1 else t[a : a + n] for a, n in spans)
-
-    return pick
-
-
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
@@ -185,17 +144,56 @@ _FAST_DECODE = {
     )
 }
 
-# What a companion's state datagram is read for (``Codec.peer_state``): the
-# arguments of protocol.state_from_odometry after the stamp, and of
-# protocol.plan_from_bezier.
+
+class _Plain:
+    """A message as the short ways read it (``Codec.state_pair``,
+    ``peer_state``, ``actuator_command``): an unsigned MAVLink 2 frame whose
+    payload fills it (untrimmed), its ``fields`` picked by name from the
+    unpacked wire tuple (a scalar's value, an array's as a tuple)."""
+
+    def __init__(self, cls: type, fields: tuple[str, ...]) -> None:
+        self.id, self.unpacker = cls.id, cls.unpacker
+        self.length = 12 + cls.unpacker.size
+        self.extra = bytes((cls.crc_extra,))
+        where = {name: (a, n) for name, a, n, _ in _decode_plan(cls)[3]}
+        self.spans = [where[name] for name in fields]
+
+    def at(self, d: bytes, at: int) -> bool:
+        """Whether ``d[at:at + length]`` is such a frame, its CRC holding."""
+        end = at + self.length
+        return (
+            d[at] == 0xFD
+            and d[at + 1] == self.length - 12
+            and not d[at + 2]
+            and d[at + 7] | d[at + 8] << 8 | d[at + 9] << 16 == self.id
+            and _crc(d[at + 1 : end - 2] + self.extra) == d[end - 2] | d[end - 1] << 8
+        )
+
+    def values(self, d: bytes, at: int) -> tuple:
+        t = self.unpacker.unpack_from(d, at + 10)
+        return tuple(t[a] if n == 1 else t[a : a + n] for a, n in self.spans)
+
+
+# What the short ways read: a vehicle's state datagram as SITLs and
+# autopilots send it at the control rate (ATTITUDE, then LOCAL_POSITION_NED);
+# a companion's (ODOMETRY, and when it shares a plan its
+# TRAJECTORY_REPRESENTATION_BEZIER: their last fields, quality and
+# valid_points, are never zero when sent); a rotor command. The fields of a
+# companion's state are the arguments of protocol.state_from_odometry after
+# the stamp, and of protocol.plan_from_bezier.
 ODOMETRY_FIELDS = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed")
 ODOMETRY_FIELDS += ("child_frame_id",)
 BEZIER_FIELDS = ("time_usec", "valid_points", "pos_x", "pos_y", "pos_z", "delta", "pos_yaw")
-_PICK_ODO, _PICK_BEZ = _picker(_ODO, ODOMETRY_FIELDS), _picker(_BEZ, BEZIER_FIELDS)
-# A companion's rotor command (``Codec.actuator_command``): its constructor's values.
-_ACT = mavlink2.MAVLink_set_actuator_control_target_message
-_ACT_LEN, _ACT_EXTRA = 12 + _ACT.unpacker.size, bytes((_ACT.crc_extra,))
-_PICK_ACT = _picker(_ACT, tuple(_ACT.fieldnames))
+_ATT = _Plain(mavlink2.MAVLink_attitude_message, tuple(mavlink2.MAVLink_attitude_message.fieldnames))
+_POS = _Plain(
+    mavlink2.MAVLink_local_position_ned_message, tuple(mavlink2.MAVLink_local_position_ned_message.fieldnames)
+)
+_ODO = _Plain(mavlink2.MAVLink_odometry_message, ODOMETRY_FIELDS)
+_BEZ = _Plain(mavlink2.MAVLink_trajectory_representation_bezier_message, BEZIER_FIELDS)
+_ACT = _Plain(
+    mavlink2.MAVLink_set_actuator_control_target_message,
+    tuple(mavlink2.MAVLink_set_actuator_control_target_message.fieldnames),
+)
 
 
 # Every reason a Codec drops a frame, as counter keys.
@@ -313,17 +311,18 @@ class Codec:
         ``decode`` then decides. A differential test holds the two together.
         A companion's vehicle sends little else, and its cost was half a
         step's reading of the vehicle (the messages' objects)."""
+        e = _ATT.length
         if (
-            len(d) != STATE_PAIR_LEN
+            len(d) != e + _POS.length
             or self.signing is not None
             or d[5] != sysid
-            or d[45] != sysid
-            or not _plain_frame(d, 0, 40, _ATT_ID, _ATT_EXTRA)
-            or not _plain_frame(d, 40, 40, _POS_ID, _POS_EXTRA)
+            or d[e + 5] != sysid
+            or not _ATT.at(d, 0)
+            or not _POS.at(d, e)
         ):
             return None
         self._count(1, 2)
-        return _STATE_VALUES.unpack_from(d, 10), _STATE_VALUES.unpack_from(d, 50)
+        return _ATT.values(d, 0), _POS.values(d, e)
 
     def peer_state(self, d: bytes) -> tuple | None:
         """A companion's state datagram, without message objects: (sysid,
@@ -333,16 +332,16 @@ class Codec:
         datagram (a trimmed payload, two senders, a bad CRC, signing on):
         ``decode`` then decides. A differential test holds the two
         together."""
-        n, e = len(d), _ODO_LEN
-        if (n != e and n != e + _BEZ_LEN) or self.signing is not None or not _plain_frame(d, 0, e, _ODO.id, _ODO_EXTRA):
+        n, e = len(d), _ODO.length
+        if (n != e and n != e + _BEZ.length) or self.signing is not None or not _ODO.at(d, 0):
             return None
         plan = None
         if n > e:
-            if d[e + 5] != d[5] or d[e + 6] != d[6] or not _plain_frame(d, e, _BEZ_LEN, _BEZ.id, _BEZ_EXTRA):
+            if d[e + 5] != d[5] or d[e + 6] != d[6] or not _BEZ.at(d, e):
                 return None
-            plan = _PICK_BEZ(_BEZ.unpacker.unpack_from(d, e + 10))
+            plan = _BEZ.values(d, e)
         self._count(1, 1 if plan is None else 2)
-        return d[5], d[6], _PICK_ODO(_ODO.unpacker.unpack_from(d, 10)), plan
+        return d[5], d[6], _ODO.values(d, 0), plan
 
     def actuator_command(self, d: bytes) -> tuple | None:
         """A datagram of one SET_ACTUATOR_CONTROL_TARGET (a companion's
@@ -350,10 +349,10 @@ class Codec:
         compid, its constructor's values), counted as ``decode`` counts it.
         None, with nothing counted, for any other datagram (a trimmed
         payload, a bad CRC, signing on): ``decode`` then decides."""
-        if len(d) != _ACT_LEN or self.signing is not None or not _plain_frame(d, 0, _ACT_LEN, _ACT.id, _ACT_EXTRA):
+        if len(d) != _ACT.length or self.signing is not None or not _ACT.at(d, 0):
             return None
         self._count(1, 1)
-        return d[5], d[6], _PICK_ACT(_ACT.unpacker.unpack_from(d, 10))
+        return d[5], d[6], _ACT.values(d, 0)
 
     def _count(self, datagrams: int, messages: int) -> None:
         c = self.counters

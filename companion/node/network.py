@@ -228,9 +228,10 @@ class FormationNetwork:
         if fast is not None:  # a peer's usual state datagram: the loop's steps, without messages
             src, compid, (time_usec, *odometry), plan = fast
             if src != self.sysid:
-                if self._peer_state(src, time_usec, state_from_odometry(*odometry)):
-                    self._heard(src, compid, addr, now)
-                if plan is not None and self._peer_plan(src, plan_from_bezier(*plan, self.epoch_us)):
+                used = self._peer_state(src, time_usec, state_from_odometry(*odometry))
+                if plan is not None:
+                    used = self._peer_plan(src, plan_from_bezier(*plan, self.epoch_us)) or used
+                if used:
                     self._heard(src, compid, addr, now)
             return out
         for m in self.codec.decode(data):

@@ -41,7 +41,7 @@ from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.core.params import HeliParams
 from companion.mav.actuators import attitude_target, controls_of
 from companion.mav.autopilots import AutopilotProfile, profile_of
-from companion.mav.codec import STATE_PAIR_LEN, Codec, StreamDecoder, mav
+from companion.mav.codec import Codec, StreamDecoder, mav
 from companion.mav.link import Link
 from companion.mav.protocol import odometry_to_state
 from companion.node.estimator import StateFilter
@@ -131,15 +131,14 @@ class VehicleLink:
         if self.addr is not None and addr != self.addr:  # the vehicle socket hears its vehicle only
             self.counters["rejected_not_vehicle"] += 1
             return False
-        if self._stream is None and len(data) == STATE_PAIR_LEN:
-            pair = self.codec.state_pair(data, self.sysid)
-            if pair is not None:  # the usual state datagram: the loop below's steps, without messages
-                (ms, *att), (pos_ms, *pv) = pair
-                self.link_wall = now
-                self._attitude(ms, att)
-                new = self._form(now)
-                self._position_ned(pos_ms, pv)
-                return self._form(now) or new
+        pair = self.codec.state_pair(data, self.sysid) if self._stream is None else None
+        if pair is not None:  # the usual state datagram: the loop below's steps, without messages
+            (ms, *att), (pos_ms, *pv) = pair
+            self.link_wall = now
+            self._attitude(ms, att)
+            new = self._form(now)
+            self._position_ned(pos_ms, pv)
+            return self._form(now) or new
         msgs = self._stream.feed(data) if self._stream is not None else self.codec.decode(data)
         new = False
         for m in msgs:
