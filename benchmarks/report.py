@@ -98,7 +98,8 @@ def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
             s = json.loads((out_dir / "summary.json").read_text())
             cpu = sum(json.loads(p.read_text()).get("cpu_s", 0.0) for p in out_dir.glob("companion*.json"))
             sitl = json.loads((out_dir / "sitl.json").read_text())
-            flying = sitl["flying_wall_s"]
+            # A tree older than the flying time in sitl.json gives it as a ratio.
+            flying = sitl.get("flying_wall_s") or sitl["sim_time_s"] / sitl["sim_to_wall"]
             row = (wall, wall - flying, flying, s["simulated_s"] / flying, cpu, sitl["cpu_s"], len(s["events"]))
             rows[name].append(row)
     lines = [
