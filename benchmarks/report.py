@@ -61,15 +61,49 @@ def run(cmd: str, cwd: Path) -> tuple[str, float]:
     return out, wall
 
 
-def stamp(wall_s: float) -> str:
+def cpu_ticks(stat: str | None = None) -> tuple[int, int] | None:
+    """(steal, total) of the cpu line of /proc/stat (or of ``stat``, its
+    text), in clock ticks; None where there is no such file. Steal is the
+    time a virtual machine's CPUs wanted to run and the hypervisor ran
+    another guest: on a shared VM it can halve a benchmark's speed for
+    minutes, more than any change. Guest time is already in user time and
+    is not counted twice."""
+    if stat is None:
+        try:
+            stat = Path("/proc/stat").read_text()
+        except OSError:
+            return None
+    # user nice system idle iowait irq softirq steal (proc(5)); then guest time.
+    ticks = [int(f) for f in stat.split("\n", 1)[0].split()[1:9]]
+    return (ticks[7] if len(ticks) > 7 else 0), sum(ticks)
+
+
+def stolen(before: tuple[int, int] | None, after: tuple[int, int] | None = None) -> str:
+    """The stamp's "N % of the CPU time stolen" between ``before`` and
+    ``after`` (cpu_ticks(); default: now), or "" when either is unknown."""
+    after = cpu_ticks() if after is None else after
+    if before is None or after is None or after[1] <= before[1]:
+        return ""
+    return f", {100 * (after[0] - before[0]) / (after[1] - before[1]):.0f} % of the CPU time stolen by the hypervisor"
+
+
+def stamp(wall_s: float, since: tuple[int, int] | None = None) -> str:
     now = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
-    return f"*Ran {now} on {machine()}; {wall_s:.0f} s wall.*"
+    return f"*Ran {now} on {machine()}; {wall_s:.0f} s wall{stolen(since)}.*"
 
 
 def commit_of(tree: str | Path) -> str:
     """The short commit a checkout is at ("unknown" outside git)."""
     r = subprocess.run(["git", "-C", str(tree), "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
     return r.stdout.strip() or "unknown"
+
+
+def flying_s(sitl: dict) -> float:
+    """The simulator's flying wall time from its sitl.json; a tree older
+    than that field gives it as the ratio of simulated to flying time."""
+    if "flying_wall_s" in sitl:
+        return sitl["flying_wall_s"]
+    return sitl["sim_time_s"] / sitl["sim_to_wall"]
 
 
 def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
@@ -98,8 +132,7 @@ def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
             s = json.loads((out_dir / "summary.json").read_text())
             cpu = sum(json.loads(p.read_text()).get("cpu_s", 0.0) for p in out_dir.glob("companion*.json"))
             sitl = json.loads((out_dir / "sitl.json").read_text())
-            # A tree older than the flying time in sitl.json gives it as a ratio.
-            flying = sitl.get("flying_wall_s") or sitl["sim_time_s"] / sitl["sim_to_wall"]
+            flying = flying_s(sitl)
             row = (wall, wall - flying, flying, s["simulated_s"] / flying, cpu, sitl["cpu_s"], len(s["events"]))
             rows[name].append(row)
     lines = [
@@ -220,7 +253,10 @@ the command named in each section and pastes what it printed, with the date
 and the machine. This project's machines are 2-core shared VMs whose timings
 drift by up to ±30 % between runs minutes apart (same code, same inputs), so
 ratios are taken within one run, and a figure is only compared with figures
-of the same table.
+of the same table. Much of that drift is other guests: each stamp says how
+much of the CPU time the hypervisor gave to them while the section ran
+(its steal time in /proc/stat), which on these machines goes from nothing
+to half for minutes at a time.
 """
 
 
@@ -287,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                     f"## {title}\n\n```sh\n{cmd}\n```\n\n{prose}\n\n{when}\n\n```text\n{out}\n```\n\n{figure}\n"
                 )
                 continue
+            ticks = cpu_ticks()
             out, wall = default_flight(work, args.profile_before) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
@@ -294,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
                 out = f"after (this tree):\n{out}\n\nbefore ({before}):\n{old}"
                 wall += old_wall
             shown = cmd or "heliform-gcs fly   # three times (with --profile-before: turn about with that tree's)"
-            parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{stamp(wall)}\n\n```text\n{out}\n```\n")
+            when = stamp(wall, ticks)
+            parts.append(f"## {title}\n\n```sh\n{shown}\n```\n\n{prose}\n\n{when}\n\n```text\n{out}\n```\n")
     text = "\n".join(parts)
     text = re.sub(r"[ \t]+\n", "\n", text)
     Path(args.out).write_text(text)
