@@ -253,10 +253,10 @@ the command named in each section and pastes what it printed, with the date
 and the machine. This project's machines are 2-core shared VMs whose timings
 drift by up to ±30 % between runs minutes apart (same code, same inputs), so
 ratios are taken within one run, and a figure is only compared with figures
-of the same table. Much of that drift is other guests: each stamp says how
+of the same table. Part of that drift is other guests: each stamp says how
 much of the CPU time the hypervisor gave to them while the section ran
-(its steal time in /proc/stat), which on these machines goes from nothing
-to half for minutes at a time.
+(its steal time in /proc/stat), which on these machines has gone from
+nothing to half, and back, within minutes.
 """
 
 
