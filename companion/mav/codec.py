@@ -148,15 +148,16 @@ _FAST_DECODE = {
 class _Plain:
     """A message as the short ways read it (``Codec.state_pair``,
     ``peer_state``, ``actuator_command``): an unsigned MAVLink 2 frame whose
-    payload fills it (untrimmed), its ``fields`` picked by name from the
-    unpacked wire tuple (a scalar's value, an array's as a tuple)."""
+    payload fills it (untrimmed), its ``fields`` (default: all, in the
+    constructor's order) picked by name from the unpacked wire tuple (a
+    scalar's value, an array's as a tuple)."""
 
-    def __init__(self, cls: type, fields: tuple[str, ...]) -> None:
+    def __init__(self, cls: type, fields: tuple[str, ...] | None = None) -> None:
         self.id, self.unpacker = cls.id, cls.unpacker
         self.length = 12 + cls.unpacker.size
         self.extra = bytes((cls.crc_extra,))
         where = {name: (a, n) for name, a, n, _ in _decode_plan(cls)[3]}
-        self.spans = [where[name] for name in fields]
+        self.spans = [where[name] for name in (cls.fieldnames if fields is None else fields)]
 
     def at(self, d: bytes, at: int) -> bool:
         """Whether ``d[at:at + length]`` is such a frame, its CRC holding."""
@@ -184,16 +185,11 @@ class _Plain:
 ODOMETRY_FIELDS = ("time_usec", "x", "y", "z", "q", "vx", "vy", "vz", "rollspeed", "pitchspeed", "yawspeed")
 ODOMETRY_FIELDS += ("child_frame_id",)
 BEZIER_FIELDS = ("time_usec", "valid_points", "pos_x", "pos_y", "pos_z", "delta", "pos_yaw")
-_ATT = _Plain(mavlink2.MAVLink_attitude_message, tuple(mavlink2.MAVLink_attitude_message.fieldnames))
-_POS = _Plain(
-    mavlink2.MAVLink_local_position_ned_message, tuple(mavlink2.MAVLink_local_position_ned_message.fieldnames)
-)
+_ATT = _Plain(mavlink2.MAVLink_attitude_message)
+_POS = _Plain(mavlink2.MAVLink_local_position_ned_message)
 _ODO = _Plain(mavlink2.MAVLink_odometry_message, ODOMETRY_FIELDS)
 _BEZ = _Plain(mavlink2.MAVLink_trajectory_representation_bezier_message, BEZIER_FIELDS)
-_ACT = _Plain(
-    mavlink2.MAVLink_set_actuator_control_target_message,
-    tuple(mavlink2.MAVLink_set_actuator_control_target_message.fieldnames),
-)
+_ACT = _Plain(mavlink2.MAVLink_set_actuator_control_target_message)
 
 
 # Every reason a Codec drops a frame, as counter keys.
