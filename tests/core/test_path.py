@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -97,18 +99,32 @@ def test_the_compiled_forecast_is_numpys_to_the_bit(rng, spec):
             np.testing.assert_array_max_ulp(fast, ref, maxulp=4)
 
 
-def test_warm_up_compiles_the_path_forecast(params):
+def test_warm_up_compiles_the_path_forecast():
     """The forecast's kernel is compiled (or loaded) before a flight, not at
-    a group leader's first step."""
-    from companion.core import path as path_module
-    from companion.core.design import ControllerConfig
+    a group leader's first step. In a fresh process: this session's own
+    warm-up has already compiled it here. Only the entry point is checked:
+    loaded from numba's cache, it carries the helper it inlines, whose own
+    dispatcher then stays empty."""
     from companion.core.jit import HAVE_NUMBA
-    from companion.core.warmup import warm_up
 
     if not HAVE_NUMBA:
         pytest.skip("without numba nothing is compiled")
-    warm_up(params, ControllerConfig(), 0.01)
-    assert path_module._states_into.signatures and path_module._interp.signatures
+    code = (
+        "import numpy as np\n"
+        "from companion.config.scenario import load_scenario\n"
+        "from companion.core import path\n"
+        "from companion.core.warmup import warm_up\n"
+        "assert not path._states_into.signatures\n"
+        "sc = load_scenario()\n"
+        "warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz)\n"
+        "before = list(path._states_into.signatures)\n"
+        "spec = path.PathSpec(((5.0, 1.0, -8.0), (40.0, 3.0, -9.0)), speed_mps=1.5)\n"
+        "path.VirtualLeader(spec).states(np.linspace(0.0, 30.0, 301))\n"
+        "print(len(before), len(path._states_into.signatures))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, check=True)
+    # One signature after the warm-up, and the flight's call adds none.
+    assert out.stdout.split() == ["1", "1"], out.stdout + out.stderr
 
 
 def test_a_heading_that_is_no_number_is_refused():
