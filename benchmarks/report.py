@@ -27,6 +27,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
+DEFAULT_SCENARIO = ROOT / "configs" / "paper_triangle6.yaml"
 
 
 def machine(load: bool = True) -> str:
@@ -106,20 +107,41 @@ def flying_s(sitl: dict) -> float:
     return sitl["sim_time_s"] / sitl["sim_to_wall"]
 
 
-def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
+def scenario_as(overrides: dict, dest: Path, scenario: Path = DEFAULT_SCENARIO) -> Path:
+    """``scenario`` with some of its top-level keys given other values
+    (``overrides``), written to ``dest``: e.g. an older tree's defaults,
+    for this tree to fly that tree's work. The files it names are made
+    absolute, as they are relative to the scenario's own folder."""
+    import yaml
+
+    doc = yaml.safe_load(scenario.read_text())
+    for key in ("helicopter", "formation"):
+        if isinstance(doc.get(key), str):
+            doc[key] = str((scenario.parent / doc[key]).resolve())
+    doc.update(overrides)
+    dest.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return dest
+
+
+def default_flight(work: Path, before: Path | None = None, before_work: dict | None = None) -> tuple[str, float]:
     """The README's main job, timed end to end, three times (warm cache);
     with ``before`` (another checkout) its flights take turns with that
-    tree's, so that the machine's drift hits both alike."""
-    trees = [("this", ROOT)] + ([("before", Path(before).resolve())] if before else [])
-    rows: dict[str, list] = {name: [] for name, _ in trees}
+    tree's, so that the machine's drift hits both alike; with
+    ``before_work`` (the default scenario's keys as that tree had them,
+    ``scenario_as``) this tree also flies that tree's work in the turns,
+    so that the machinery alone is compared."""
+    trees = [("this", ROOT, [])] + ([("before", Path(before).resolve(), [])] if before else [])
+    if before and before_work:
+        trees.append(("this*", ROOT, [str(scenario_as(before_work, work / "before_work.yaml"))]))
+    rows: dict[str, list] = {name: [] for name, _, _ in trees}
     t_total = 0.0
     for k in range(3):
-        for name, tree in trees:
-            out_dir = work / f"fly-{name}{k}"
+        for name, tree, scenario in trees:
+            out_dir = work / f"fly-{name.rstrip('*')}{'-as-before' if name.endswith('*') else ''}{k}"
             t0 = time.perf_counter()
             # cwd: ``python -m`` imports the tree's own code first.
             r = subprocess.run(
-                [sys.executable, "-m", "groundstation.cli", "fly", "--no-progress", "--out", str(out_dir)],
+                [sys.executable, "-m", "groundstation.cli", "fly", *scenario, "--no-progress", "--out", str(out_dir)],
                 cwd=tree,
                 capture_output=True,
                 text=True,
@@ -140,22 +162,29 @@ def default_flight(work: Path, before: Path | None = None) -> tuple[str, float]:
         "  fault events",
     ]
     for k in range(3):
-        for name, _ in trees:
+        for name, _, _ in trees:
             wall, around, flying, ratio, cpu, sim_cpu, ev = rows[name][k]
             lines.append(
                 f"{k + 1:3d}  {name:6s}  {wall:20.1f}  {around:8.1f}  {flying:8.1f}  {ratio:15.2f}  {cpu:16.1f}"
                 f"  {sim_cpu:15.1f}  {ev:12d}"
             )
-    med = {name: [sorted(r[j] for r in rows[name])[1] for j in range(3)] for name, _ in trees}
-    for name, _ in trees:
-        wall, around, flying = med[name]
+    # Medians of the three runs: command-to-summary, around, flying, companions' and simulator's CPU.
+    med = {name: [sorted(r[j] for r in rows[name])[1] for j in (0, 1, 2, 4, 5)] for name, _, _ in trees}
+    for name, _, _ in trees:
+        wall, around, flying = med[name][:3]
         lines.append(
             f"median ({name}): command-to-summary {wall:.1f} s, around the flight {around:.1f} s, flying {flying:.1f} s"
         )
     if before:
         lines.append(f"before: {before}, commit {commit_of(before)}")
-        (a, b), names = (med["this"], med["before"]), ("command-to-summary", "around the flight", "flying")
-        lines.append("before/this: " + ", ".join(f"{n} {y / x:.2f}x" for n, x, y in zip(names, a, b, strict=True)))
+        names = ("command-to-summary", "around the flight", "flying", "companions CPU", "simulator CPU")
+        for this in [name for name, _, _ in trees if name != "before"]:
+            a, b = med[this], med["before"]
+            ratios = ", ".join(f"{n} {y / x:.2f}x" for n, x, y in zip(names, a, b, strict=True))
+            lines.append(f"before/{this}: {ratios}")
+        if before_work:
+            work_keys = json.dumps(before_work)
+            lines.append(f"this*: this tree flying the before tree's work, the default scenario with {work_keys}")
     return "\n".join(lines), t_total
 
 
@@ -203,7 +232,10 @@ SECTIONS = {
         '"command-to-summary" is the wall time of the whole command (its plots included); "flying" the '
         'simulator\'s, from the start gate to the last step; "around" the rest (starting the processes, '
         "assigning the roles, the summary and the plots). With `--profile-before DIR` the flights of that "
-        "checkout take turns with this tree's, and the last line gives the ratios of the medians. The "
+        "checkout take turns with this tree's, and the last lines give the ratios of the medians. With "
+        "`--before-work KEYS` as well (that tree's defaults, as top-level keys of the default scenario in JSON), "
+        "this tree also flies the default scenario with those keys in each turn (rows `this*`): the same work "
+        "as the older tree's default flight, so that its ratios compare the machinery alone. The "
         "targets: flying at 10x real time or faster (10 s), and 15 s from the command to the summary.",
     ),
     "profile": (
@@ -302,6 +334,13 @@ def main(argv: list[str] | None = None) -> int:
         metavar="DIR",
         help="also profile, and fly the default flight of, the checkout in DIR (before-and-after)",
     )
+    ap.add_argument(
+        "--before-work",
+        metavar="JSON",
+        type=json.loads,
+        help="with --profile-before: the default scenario's top-level keys as that tree had them "
+        "(JSON); this tree also flies that work in the default flight's turns",
+    )
     ap.add_argument("--out", default=str(DOC), help=f"the document to write (default {DOC.relative_to(ROOT)})")
     ap.add_argument("--campaign", metavar="DIR", help="a flown campaign's folder for the campaign section")
     ap.add_argument("--campaign-note", metavar="TEXT", help="said after the campaign's stamp (e.g. what else ran)")
@@ -324,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
                 )
                 continue
             ticks = cpu_ticks()
-            out, wall = default_flight(work, args.profile_before) if cmd is None else run(cmd, ROOT)
+            out, wall = default_flight(work, args.profile_before, args.before_work) if cmd is None else run(cmd, ROOT)
             if key == "profile" and args.profile_before:
                 old, old_wall = run(f"{cmd} --tree {shlex.quote(args.profile_before)}", ROOT)
                 before = f"{args.profile_before}, commit {commit_of(args.profile_before)}"
