@@ -27,7 +27,6 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "benchmarks.md"
-DEFAULT_SCENARIO = ROOT / "configs" / "paper_triangle6.yaml"
 
 
 def machine(load: bool = True) -> str:
@@ -107,37 +106,24 @@ def flying_s(sitl: dict) -> float:
     return sitl["sim_time_s"] / sitl["sim_to_wall"]
 
 
-def scenario_as(overrides: dict, dest: Path, scenario: Path = DEFAULT_SCENARIO) -> Path:
-    """``scenario`` with some of its top-level keys given other values
-    (``overrides``), written to ``dest``: e.g. an older tree's defaults,
-    for this tree to fly that tree's work. The files it names are made
-    absolute, as they are relative to the scenario's own folder."""
-    import yaml
-
-    doc = yaml.safe_load(scenario.read_text())
-    for key in ("helicopter", "formation"):
-        if isinstance(doc.get(key), str):
-            doc[key] = str((scenario.parent / doc[key]).resolve())
-    doc.update(overrides)
-    dest.write_text(yaml.safe_dump(doc, sort_keys=False))
-    return dest
-
-
 def default_flight(work: Path, before: Path | None = None, before_work: dict | None = None) -> tuple[str, float]:
     """The README's main job, timed end to end, three times (warm cache);
     with ``before`` (another checkout) its flights take turns with that
     tree's, so that the machine's drift hits both alike; with
-    ``before_work`` (the default scenario's keys as that tree had them,
-    ``scenario_as``) this tree also flies that tree's work in the turns,
-    so that the machinery alone is compared."""
+    ``before_work`` (the default scenario's top-level keys as that tree
+    had them) this tree also flies that tree's work in the turns, so that
+    the machinery alone is compared."""
     trees = [("this", ROOT, [])] + ([("before", Path(before).resolve(), [])] if before else [])
     if before and before_work:
-        trees.append(("this*", ROOT, [str(scenario_as(before_work, work / "before_work.yaml"))]))
+        from companion.config.scenario import load_scenario, scenario_with
+
+        as_before = scenario_with(load_scenario(), before_work, work / "before_work.yaml")
+        trees.append(("this*", ROOT, [as_before.file]))
     rows: dict[str, list] = {name: [] for name, _, _ in trees}
     t_total = 0.0
     for k in range(3):
-        for name, tree, scenario in trees:
-            out_dir = work / f"fly-{name.rstrip('*')}{'-as-before' if name.endswith('*') else ''}{k}"
+        for i, (name, tree, scenario) in enumerate(trees):
+            out_dir = work / f"fly-{i}-{k}"
             t0 = time.perf_counter()
             # cwd: ``python -m`` imports the tree's own code first.
             r = subprocess.run(

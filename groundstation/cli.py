@@ -317,9 +317,9 @@ def _fly(args) -> int:
     forward = parse_gcs_out(gcs_out)  # a bad address fails here, before anything starts
     out = run_folder(args.out)
     if args.ideal:
-        from companion.config.fleet import scenario_with_fleet
+        from companion.config.scenario import scenario_with
 
-        ideal = scenario_with_fleet(scenario, "ideal", out / "scenario.yaml")
+        ideal = scenario_with(scenario, {"fleet": "ideal"}, out / "scenario.yaml")
         scenario = ideal.with_changes(autopilot=scenario.autopilot, output=scenario.output)
     clock = "real time" if args.realtime else "lockstep" + (f" at {args.speedup:g}x" if args.speedup else "")
     watch = f"; telemetry also to udpout:{forward[0]}:{forward[1]}" if forward is not None else ""

@@ -22,12 +22,9 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import yaml
-
-from companion.config.loader import Section, load_yaml
+from companion.config.loader import Section
 
 
 @dataclass(frozen=True)
@@ -277,25 +274,6 @@ def parse_fleet(raw: Any, file: str, sysids: set[int]) -> FleetSpec:
     return dataclasses.replace(d, **values)
 
 
-def scenario_with_fleet(scenario: Any, fleet: object, path: str | Path) -> Any:
-    """The scenario with its ``fleet:`` section replaced (e.g. ``"ideal"``),
-    written to ``path`` for the simulator and the companions to read (its
-    helicopter and formation files named by absolute path), and loaded."""
-    from companion.config.scenario import load_scenario
-
-    src = Path(scenario.file)
-    data = load_yaml(src)
-    data["helicopter"] = str(Path(scenario.params_file).resolve())
-    if isinstance(data.get("formation"), str):
-        fp = Path(data["formation"])
-        data["formation"] = str((fp if fp.is_absolute() or fp.exists() else src.parent / fp).resolve())
-    data["fleet"] = fleet
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return load_scenario(path)
-
-
 def _range(s: Section, name: str, default: tuple[float, float]) -> tuple[float, float]:
     if not s.has(name):
         s.raw(name, None)
@@ -321,5 +299,4 @@ __all__ = [
     "NavNoise",
     "VehicleOverrides",
     "parse_fleet",
-    "scenario_with_fleet",
 ]

@@ -442,3 +442,23 @@ def load_scenario(path: str | Path | None = None) -> Scenario:
         if isinstance(exc, ConfigError):
             raise
         raise ConfigError(f"{p}: {exc}") from None
+
+
+def scenario_with(scenario: Scenario, changes: dict[str, Any], path: str | Path) -> Scenario:
+    """The scenario with some of its top-level keys given other values
+    (``changes``, e.g. ``{"fleet": "ideal"}``), written to ``path`` for the
+    simulator and the companions to read (its helicopter and formation
+    files named by absolute path, as they were relative to its own
+    folder), and loaded."""
+    import yaml
+
+    src = Path(scenario.file)
+    data = load_yaml(src)
+    data["helicopter"] = str(Path(scenario.params_file).resolve())
+    if isinstance(data.get("formation"), str):
+        data["formation"] = str(_formation_file(src, data["formation"]).resolve())
+    data.update(changes)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_scenario(path)

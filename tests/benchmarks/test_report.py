@@ -36,29 +36,3 @@ def test_flying_time_from_either_form_of_sitl_json():
     assert flying_s({"flying_wall_s": 12.5, "sim_time_s": 100.0, "sim_to_wall": 7.0}) == 12.5
     # A tree older than the field: 100 simulated s at 4x real time is 25 s flying.
     assert flying_s({"sim_time_s": 100.0, "sim_to_wall": 4.0}) == 25.0
-
-
-def test_the_before_trees_work_is_the_default_scenario_with_its_keys(tmp_path):
-    """What this tree flies as an older tree's work: the default scenario
-    with only the given keys changed, loadable from any folder."""
-    import dataclasses
-
-    from benchmarks.report import DEFAULT_SCENARIO, scenario_as
-    from companion.config.scenario import load_scenario
-
-    keys = {"fleet": "ideal", "controller": {"k_max": 3, "terminal_scale": 0.1, "leader_forecast": "constant_velocity"}}
-    ours, theirs = load_scenario(DEFAULT_SCENARIO), load_scenario(scenario_as(keys, tmp_path / "before.yaml"))
-    assert ours.fleet.realism and not theirs.fleet.realism
-    assert (theirs.controller.k_max, theirs.controller.terminal_scale) == (3, 0.1)
-    assert theirs.controller.leader_forecast == "constant_velocity"
-    # Everything else as the default scenario has it: the helicopter, the
-    # formation, the vehicles, the path, the wind, the rest of the controller.
-    # The formation's file is named by its absolute path there.
-    changed = {"fleet", "controller", "file", "formation"}
-    for f in dataclasses.fields(ours):
-        if f.name not in changed:
-            assert getattr(theirs, f.name) == getattr(ours, f.name), f.name
-    assert theirs.formation == str((DEFAULT_SCENARIO.parent / ours.formation).resolve())
-    assert dataclasses.replace(theirs.controller, k_max=4, terminal_scale=1.0, leader_forecast="horizon") == (
-        ours.controller
-    )
