@@ -163,11 +163,19 @@ def breaches(t: np.ndarray, dist: np.ndarray, pair: np.ndarray, limit: np.ndarra
 
 
 def summarize(
-    out_dir: Path, scenario, formation, seed: int, wall_s: float, interrupted: bool = False, record=None
+    out_dir: Path,
+    scenario,
+    formation,
+    seed: int,
+    wall_s: float,
+    interrupted: bool = False,
+    record=None,
+    duration_s: float | None = None,
 ) -> dict:
     """The flight's summary. ``record`` (a ``flight.FlightRecord``) gives the
     formations flown and the commands sent; without it, the scenario's
-    formation throughout."""
+    formation throughout. ``duration_s``: the flight's own (``fly
+    --duration``), else the scenario's."""
     out_dir = Path(out_dir)
     messages = read_tlog(out_dir / "flight.tlog") if (out_dir / "flight.tlog").exists() else []
     ferr = status_series(messages, "ferr_m")
@@ -217,7 +225,9 @@ def summarize(
             for f in flown:
                 limit[t >= f["from_s"]] = f["min_separation_m"]
             breach_list = breaches(t, dist, pair, limit, ids)
-            rows = _rows(header, rec, scenario, formation, g1)
+            for n, f in enumerate(flown):
+                f["rows"] = _rows(header, rec, scenario, f, formation if n == 0 else None, g1)
+            rows = flown[0]["rows"]
     for f in flown:  # each formation's errors and closest pass over its own span
         f["helicopters"] = {}
         for s in scenario.sysids:
@@ -243,7 +253,7 @@ def summarize(
         "formations": flown,
         "commands": record.commands if record is not None else [],
         "seed": seed,
-        "duration_s": scenario.duration_s,
+        "duration_s": duration_s if duration_s is not None else scenario.duration_s,
         "simulated_s": sim_t,
         "wall_s": wall_s,
         "sim_to_wall": sim_t / wall_s if wall_s > 0 else None,
@@ -285,14 +295,41 @@ def _formations(record, formation, sim_time_s: float | None) -> list[dict]:
     return flown
 
 
-def _rows(header: dict, rec: np.ndarray, scenario, formation, gust_end_s: float) -> list:
-    """Row-by-row errors (groundstation/rows.py) after convergence: after the
-    gust, or after the first third of a flight without one; at 50 Hz."""
+def _rows(header: dict, rec: np.ndarray, scenario, flown: dict, formation, gust_end_s: float) -> list:
+    """Row-by-row errors (groundstation/rows.py) of one formation flown, over
+    its own span, with its own roles, after convergence: for the scenario's
+    formation, after the gust (or after the first third of a flight without
+    one); for a later one, after its transition. At 50 Hz. Rows with nothing
+    after convergence yet have no peak (None)."""
     from groundstation.rows import rows_of_flight
 
-    after = gust_end_s if math.isfinite(gust_end_s) else scenario.duration_s / 3.0
+    roles = formation.roles if formation is not None else _roles_of(flown.get("roles"))
+    if not roles:
+        return []
+    a, b = flown["from_s"], flown["to_s"]
+    if flown.get("source") == "scenario":
+        after = gust_end_s if math.isfinite(gust_end_s) else scenario.duration_s / 3.0
+    else:
+        after = a + float((flown.get("plan") or {}).get("duration_s") or 0.0)
+    inside = (rec[:, 0] >= a) & (rec[:, 0] < b)
     stride = max(1, round(scenario.control_rate_hz / 50.0))
-    return rows_of_flight(header, rec, formation.roles, scenario.params, after, stride)
+    rows = rows_of_flight(header, rec[inside], roles, scenario.params, after, stride)
+    for row in rows:
+        row["after_s"] = round(after, 2)
+    return rows
+
+
+def _roles_of(table) -> dict:
+    """A flight record's role table back to roles (empty if it is not one)."""
+    from companion.mav.protocol import Role
+
+    try:
+        return {
+            int(s): Role(int(r["scheme"]), tuple(int(v) for v in r["leaders"]), tuple(float(v) for v in r["desired"]))
+            for s, r in (table or {}).items()
+        }
+    except (KeyError, TypeError, ValueError):
+        return {}
 
 
 def _role_name(formation, s: int) -> str:
@@ -332,14 +369,20 @@ def print_table(summary: dict) -> str:
             f"{cu.get('median', math.nan):10.0f} {cu.get('p99', math.nan):7.0f} "
             f"{h.get('deadline_misses', 0):6d}"
         )
-    for row in summary.get("rows", []):
-        amp = row["amplification"]
-        peak = "-" if row["peak_m"] is None else f"{row['peak_m']:.3f}"
-        rms = "-" if row["rms_m"] is None else f"{row['rms_m']:.3f}"
-        lines.append(
-            f"row {row['row']} ({len(row['helicopters'])} helicopters): peak {peak} m, RMS {rms} m after convergence"
-            + ("" if amp is None else f", {amp:.2f}x the row ahead")
-        )
+    flown = summary.get("formations", [])
+    tables = [(f, f.get("rows") or []) for f in flown] if flown else [({}, summary.get("rows", []))]
+    for f, rows in tables:
+        if len(tables) > 1 and rows:
+            lines.append(f"rows of {Path(str(f['formation'])).name} ({f['from_s']:.1f} - {f['to_s']:.1f} s):")
+        for row in rows:
+            amp = row["amplification"]
+            peak = "-" if row["peak_m"] is None else f"{row['peak_m']:.3f}"
+            rms = "-" if row["rms_m"] is None else f"{row['rms_m']:.3f}"
+            when = "after convergence" if row["peak_m"] is not None else "(nothing after convergence yet)"
+            lines.append(
+                f"{'  ' if len(tables) > 1 else ''}row {row['row']} ({len(row['helicopters'])} helicopters): "
+                f"peak {peak} m, RMS {rms} m {when}" + ("" if amp is None else f", {amp:.2f}x the row ahead")
+            )
     md = summary.get("min_distance")
     if md:
         lines.append(
@@ -347,7 +390,6 @@ def print_table(summary: dict) -> str:
             f"t = {md['t_s']:.1f} s); minimum separation {summary['min_separation_m']:g} m; "
             f"lockstep misses {summary['lockstep_misses']}"
         )
-    flown = summary.get("formations", [])
     if len(flown) > 1:
         lines.append("formations flown:")
         for f in flown:

@@ -41,7 +41,9 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the scenario's)")
     fly.add_argument("--seed", type=int, help="override the scenario's seed")
     fly.add_argument("--no-progress", action="store_true", help="no progress bar")
-    fly.add_argument("--no-plots", action="store_true", help="no trajectories.png and errors.png after the flight")
+    fly.add_argument(
+        "--no-plots", action="store_true", help="no figures after the flight (heliform-gcs plot draws them later)"
+    )
     fly.add_argument(
         "--base-port",
         type=int,
@@ -167,7 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     new.add_argument("--out", metavar="FILE", help="write the formation here (default: standard output)")
 
-    pl = sub.add_parser("plot", help="render trajectories.png and errors.png from a tlog")
+    pl = sub.add_parser(
+        "plot",
+        help="render a flight's figures from its tlog: trajectories.png, errors.png, plan.png, separation.png, "
+        "and rows.png for a formation of two rows or more",
+    )
     pl.add_argument("tlog")
     pl.add_argument("--out", metavar="DIR", help="where to write the figures (default: next to the tlog)")
 

@@ -571,6 +571,10 @@ def _fly(
         "state": "starting",  # then "flying", then "over" ('heliform-gcs status' tells a stale run folder)
         "pids": {"gcs": os.getpid()},  # the flight is over when none of them is alive
         "command_lines": {},  # each child's command line
+        # Where the group frame is and how the vehicles' stamps map to the
+        # flight's clock: what the plots need to put every vehicle's reports
+        # in one frame on one clock (groundstation/tracks.py).
+        "group_frame": group_frame(scenario),
     }
     info_path = out_dir / "flight.json"
     info_path.write_text(strict_json(flight_info))
@@ -772,7 +776,10 @@ def _fly(
     wall = time.monotonic() - started
     from groundstation.analysis import summarize
 
-    summary = summarize(out_dir, scenario, formation, seed, wall, interrupted=interrupted(), record=record)
+    summary = summarize(
+        out_dir, scenario, formation, seed, wall, interrupted=interrupted(), record=record, duration_s=duration
+    )
+    summary["group_frame"] = flight_info["group_frame"]
     summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
     # The copy for a user's ground station: where, and how many datagrams.
     summary["gcs_out"] = {"address": flight_info["gcs_out"], "datagrams": link.forwarded}
@@ -1014,10 +1021,17 @@ class GroupWatch:
         print(("\n" if self.tty else "") + f"heliform-gcs: {text}", file=sys.stderr, flush=True)
 
     def text(self, m, t_sim: float) -> None:
-        """Warnings and errors of the group, as they come (holds, failsafes, a lost link)."""
+        """Warnings and errors of the group, as they come (holds, failsafes,
+        re-inits, a lost link, a refused command): printed, and kept in the
+        summary's events with their kind."""
         if m.severity <= mav.MAV_SEVERITY_WARNING:
             who = "vehicle" if m.get_srcComponent() != COMPANION_COMPID else "companion"
-            self.say(f"t = {t_sim:.1f} s: {who} {m.get_srcSystem()}: {m.text}")
+            s = m.get_srcSystem()
+            text = f"{who} {s}: {m.text}"
+            self.events.append(
+                {"t_s": round(t_sim, 2), "wall": time.time(), "sysid": s, "what": text, "kind": text_kind(m.text)}
+            )
+            self.say(f"t = {t_sim:.1f} s: {text}")
 
     def heard_from(self, m, t_sim: float) -> None:
         """Any frame of a companion: it is alive."""
@@ -1067,6 +1081,39 @@ class GroupWatch:
             if now - heard > self.SILENT_S and s not in self.silent and s not in finished:
                 self.silent.add(s)
                 self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s)
+
+
+# The kinds of a warning's text, first match wins: what the summary's
+# events count by (the texts are the companions' and the vehicles' own).
+TEXT_KINDS = (
+    ("failsafe", ("failsafe", "no target for")),
+    ("re-init", ("re-init",)),
+    ("refused", ("refused",)),
+    ("link lost", ("link lost", "leader lost")),
+    ("hold", ("hold",)),
+    ("controller error", ("controller error",)),
+)
+
+
+def text_kind(text: str) -> str:
+    """The kind of a warning a process sent (``TEXT_KINDS``), else ``warning``."""
+    low = text.lower()
+    for kind, words in TEXT_KINDS:
+        if any(w in low for w in words):
+            return kind
+    return "warning"
+
+
+def group_frame(scenario) -> dict:
+    """The group's home [lat deg, lon deg, alt m], and its clock: the boards'
+    own (``vehicle``: one clock for all, the ideal fleet) or GPS time from
+    the fleet's epoch (``gps``: every board its own clock)."""
+    clocks = bool(scenario.fleet.realism and scenario.fleet.clocks)
+    return {
+        "home": [float(v) for v in scenario.home],
+        "clock": "gps" if clocks else "vehicle",
+        "epoch_unix_s": float(scenario.fleet.epoch_unix_s) if clocks else None,
+    }
 
 
 class FlightError(RuntimeError):
