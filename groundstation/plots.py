@@ -146,7 +146,7 @@ def follower_series(messages) -> list[tuple]:
         if not ms:
             continue
         scheme = np.array([int(series["role"][i]) for i in ms])
-        if not np.any(np.isin(scheme, list(ANGLES))):  # the leader throughout, or no role yet
+        if not np.any(np.isin(scheme, (L_ALPHA, L_L))):  # the leader throughout, or no role yet
             continue
         t = np.array(ms) / 1000.0
         e = np.array([[series[k][i] for k in STATUS[:4]] for i in ms])
