@@ -30,10 +30,12 @@ DURATION = 15.0
 SETTLED_S = 10.0
 
 
+FLY = [sys.executable, "-m", "groundstation.cli", "fly", "--no-progress", "--gcs-out", "none"]
+
+
 def _fly(out: Path, *extra: str) -> None:
     res = subprocess.run(
-        [sys.executable, "-m", "groundstation.cli", "fly", "--out", str(out), "--no-progress"]
-        + ["--gcs-out", "none", "--base-port", str(free_block()), "--duration", str(DURATION), *extra],
+        [*FLY, "--out", str(out), "--base-port", str(free_block()), "--duration", str(DURATION), *extra],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -93,7 +95,7 @@ def test_plan_view_draws_the_formation_at_its_size(flown):
     """Each snapshot of the plan view has every helicopter, and once settled
     its shape is the formation's: the sorted pairwise distances of the dots
     against those of the slots (rotation and place do not matter)."""
-    _, out, figures, _ = flown
+    _, _, figures, _ = flown
     sc = load_scenario(ROOT / "configs" / "paper_triangle6.yaml")
     slots = np.array(list(slot_positions(formation_of(sc)).values()))
     ax = figures["plan.png"].axes[0]
