@@ -142,41 +142,86 @@ def test_fly_exits_3_on_a_breach(monkeypatch, tmp_path, capsys):
 
 @pytest.mark.parametrize("n", [48])
 def test_plots_of_a_48_helicopter_formation_render(tmp_path, n):
-    """A synthetic tlog of a generated 48-helicopter triangle flying north
-    (positions at 10 Hz, the companions' leaders) and its rows: the five figures render."""
+    """A real fleet's tlog of a generated 48-helicopter triangle flying
+    north, made as the SITL's real fleet reports: each board booted at its
+    own time (SYSTEM_TIME pairs its time since boot with GPS time) and each
+    EKF origin 3-30 m from home (GPS_GLOBAL_ORIGIN), positions at 10 Hz, the
+    companions' leaders; and the summary's rows. The figures draw the
+    formation as it flew: every snapshot of the plan view has all 48 at the
+    formation's shape and place, the separation is the spacing throughout."""
+    import itertools
     import math
 
+    import numpy as np
+
+    from companion.core.geodesy import GeoPoint, LocalFrame
     from companion.mav.codec import Codec, mav
     from companion.mav.protocol import COMPANION_COMPID
     from groundstation.flight import TlogWriter
     from groundstation.formation import generate_formation, parse_formation, slot_positions
     from groundstation.plots import render
+    from groundstation.rows import depths, row_summary
 
+    home = GeoPoint(53.5232, -113.5263, 668.0)
+    group = LocalFrame(home)
+    epoch_us = 1_781_006_400_000_000
     f = parse_formation(generate_formation("triangle", n, 4.0), "tri48", tuple(range(1, n + 1)))
     slots = slot_positions(f)
+    rng = np.random.default_rng(7)
+    boot_ms = {s: int(rng.uniform(20_000, 600_000)) for s in slots}  # each board's age at t = 0
+    origin_ned = {
+        s: np.array([*(rng.uniform(3, 30) * np.array([math.cos(a), math.sin(a)])), 0.0])
+        for s, a in ((s, rng.uniform(0, 2 * math.pi)) for s in slots)
+    }
+    origins = {s: group.to_geodetic(o) for s, o in origin_ned.items()}
     log = TlogWriter(tmp_path / "flight.tlog")
     for k in range(100):  # 10 s
         t_ms = 100 * k
         for s, p in slots.items():
             vehicle = Codec(s, 1)
             companion = Codec(s, COMPANION_COMPID)
+            if k % 10 == 0:  # 1 Hz: the board's clock and its origin
+                unix = epoch_us + t_ms * 1000
+                log.write(vehicle.encode(mav.MAVLink_system_time_message(unix, boot_ms[s] + t_ms)))
+                o = origins[s]
+                log.write(
+                    vehicle.encode(
+                        mav.MAVLink_gps_global_origin_message(
+                            round(o.lat_deg * 1e7), round(o.lon_deg * 1e7), round(o.alt_m * 1000), unix
+                        )
+                    )
+                )
             wobble = 0.2 * math.sin(0.5 * k + s)
-            msg = mav.MAVLink_local_position_ned_message(t_ms, p[0] + 0.15 * k, p[1] + wobble, -10.0, 1.5, 0, 0)
+            where = np.array([p[0] + 0.15 * k, p[1] + wobble, -10.0])
+            local = LocalFrame(origins[s]).to_ned(group.to_geodetic(where))  # in its own EKF frame
+            msg = mav.MAVLink_local_position_ned_message(boot_ms[s] + t_ms, *local, 1.5, 0, 0)
             log.write(vehicle.encode(msg))
-            if k % 2 == 0:
+            if k % 2 == 0:  # the companions stamp their status on the group clock
                 role = f.roles[s]
                 for name, value in (("role", role.scheme), *zip(("lead1", "lead2"), role.leaders, strict=False)):
                     log.write(companion.encode(mav.MAVLink_named_value_int_message(t_ms, name.encode(), int(value))))
     log.close()
     # The summary's row-by-row errors of that mesh (nine rows), from made-up error series.
-    import numpy as np
-
-    from groundstation.rows import depths, row_summary
-
     t = np.arange(0.0, 10.0, 0.1)
     errors = {s: 0.05 * (1 + s % 3) * np.abs(np.sin(t + s)) for s in f.roles if s != f.leader}
     rows = row_summary(t, errors, depths(f.roles), 2.0)
-    (tmp_path / "summary.json").write_text(json.dumps({"min_separation_m": f.min_separation_m, "rows": rows}))
-    paths = render(tmp_path / "flight.tlog")
+    frame = {"home": [home.lat_deg, home.lon_deg, home.alt_m], "clock": "gps", "epoch_unix_s": epoch_us * 1e-6}
+    summary = {"min_separation_m": f.min_separation_m, "rows": rows, "group_frame": frame}
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    figures = {}
+    paths = render(tmp_path / "flight.tlog", inspect=lambda name, fig: figures.__setitem__(name, fig))
     assert [p.name for p in paths] == ["trajectories.png", "errors.png", "plan.png", "separation.png", "rows.png"]
-    assert all(p.stat().st_size > 10_000 for p in paths)
+    plan = figures["plan.png"].axes[0]
+    snaps = [c.get_offsets() for c in plan.collections]
+    assert len(snaps) == 10  # every second of 10 s
+    want = np.array([slots[s][:2] for s in sorted(slots)])
+    for j, dots in enumerate(snaps):  # (east, north), the formation moved north 1.5 m/s, wobbling 0.2 m east
+        dots = np.asarray(dots)[:, ::-1]
+        assert dots.shape == (n, 2)
+        moved = want + np.array([1.5 * j, 0.0])
+        assert np.max(np.abs(dots - moved)) < 0.21, j
+    pairs = [np.linalg.norm(a - b) for a, b in itertools.combinations(want, 2)]
+    line = figures["separation.png"].axes[0].get_lines()[0]
+    assert len(line.get_ydata()) == 100
+    assert np.min(line.get_ydata()) == pytest.approx(min(pairs), abs=0.41)  # two wobbles of 0.2 m
+    assert len(figures["rows.png"].axes[0].patches) == 2 * len(rows)  # peak and RMS bars of the nine rows

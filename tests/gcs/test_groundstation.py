@@ -218,6 +218,33 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
     for s, series in _ferr(out).items():
         tail = series[series[:, 0] >= 40, 1]
         assert np.sqrt(np.mean(tail**2)) < 0.35, s
+    # Rows follow the formation in force: the triangle's two rows over its
+    # span, the line's five (one helicopter each) over its own, after its
+    # transition; a line peak of metres would be the triangle's roles
+    # measured on the line.
+    assert [len(r["helicopters"]) for r in flown[0]["rows"]] == [2, 3]
+    assert [r["helicopters"] for r in flown[1]["rows"]] == [[2], [3], [4], [5], [6]]
+    assert all(r["after_s"] == pytest.approx(flown[1]["from_s"] + 10.0, abs=0.02) for r in flown[1]["rows"])
+    assert all(r["peak_m"] is not None and r["peak_m"] < 1.0 for r in flown[1]["rows"]), flown[1]["rows"]
+    # errors.png reads helicopter 5's l-l stretch (l13, l23, beta) and its
+    # l-alpha stretch (l, alpha) each in its own units: beta and alpha in
+    # degrees within a heading's range, the change marked.
+    from groundstation.plots import render
+
+    figures = {}
+    render(out / "flight.tlog", tmp_path / "again", inspect=lambda name, fig: figures.__setitem__(name, fig))
+    axes = figures["errors.png"].axes
+    five = [ax for ax in axes if ax.get_ylabel().startswith("5: ")]
+    assert [ax.get_ylabel() for ax in five] == [
+        "5: l13 [m] | l [m]",
+        "5: l23 [m] | alpha [deg]",
+        "5: beta [deg] | z [m]",
+        "5: yaw [deg]",
+    ]
+    for ax in five:
+        assert all(np.all(np.abs(np.asarray(ln.get_ydata(), dtype=float)) <= 360.0) for ln in ax.get_lines()[:4])
+    assert any(ln.get_xdata()[0] == ln.get_xdata()[-1] for ln in five[0].get_lines())  # the change's vertical line
+    assert len(figures["rows.png"].axes) == 2  # one panel per formation flown
 
 
 def test_reconfigure_plans_a_crossing_change_instead_of_refusing(tmp_path):
