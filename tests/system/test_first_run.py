@@ -80,6 +80,8 @@ def test_first_flight_on_an_empty_cache_from_a_read_only_install(tmp_path):
     # A clean first flight: every helicopter flew and nothing was reported as a fault.
     summary = strict_json((run / "out" / "summary.json").read_text())
     assert len(summary["helicopters"]) == 6
-    faults = [e for e in summary["events"] if any(w in e["what"] for w in ("silent", "lost", "hold", "no answer"))]
-    assert faults == [], faults
-    assert "silent" not in out and "no answer" not in out, out
+    # Every warning a process printed is an event (with its kind: hold,
+    # failsafe, re-init, link lost, refused), so none at all is a clean flight.
+    assert summary["events"] == [], summary["events"]
+    for word in ("silent", "no answer", "hold", "lost", "failsafe", "re-init", "refused"):
+        assert word not in out, (word, out)
