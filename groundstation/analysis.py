@@ -225,8 +225,9 @@ def summarize(
             for f in flown:
                 limit[t >= f["from_s"]] = f["min_separation_m"]
             breach_list = breaches(t, dist, pair, limit, ids)
+            length = duration_s if duration_s is not None else scenario.duration_s
             for n, f in enumerate(flown):
-                f["rows"] = _rows(header, rec, scenario, f, formation if n == 0 else None, g1)
+                f["rows"] = _rows(header, rec, scenario, f, formation if n == 0 else None, g1, length)
             rows = flown[0]["rows"]
     for f in flown:  # each formation's errors and closest pass over its own span
         f["helicopters"] = {}
@@ -295,7 +296,9 @@ def _formations(record, formation, sim_time_s: float | None) -> list[dict]:
     return flown
 
 
-def _rows(header: dict, rec: np.ndarray, scenario, flown: dict, formation, gust_end_s: float) -> list:
+def _rows(
+    header: dict, rec: np.ndarray, scenario, flown: dict, formation, gust_end_s: float, duration_s: float
+) -> list:
     """Row-by-row errors (groundstation/rows.py) of one formation flown, over
     its own span, with its own roles, after convergence: for the scenario's
     formation, after the gust (or after the first third of a flight without
@@ -308,7 +311,7 @@ def _rows(header: dict, rec: np.ndarray, scenario, flown: dict, formation, gust_
         return []
     a, b = flown["from_s"], flown["to_s"]
     if flown.get("source") == "scenario":
-        after = gust_end_s if math.isfinite(gust_end_s) else scenario.duration_s / 3.0
+        after = gust_end_s if math.isfinite(gust_end_s) else duration_s / 3.0
     else:
         after = a + float((flown.get("plan") or {}).get("duration_s") or 0.0)
     inside = (rec[:, 0] >= a) & (rec[:, 0] < b)

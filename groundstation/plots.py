@@ -130,9 +130,10 @@ STATUS = ("e1", "e2", "e3", "e4", "d1", "d2", "d3", "d4", "role", "lead1", "lead
 
 
 def follower_series(messages) -> list[tuple]:
-    """Per follower: (sysid, t, desired (k, 4), flown (k, 4), scheme (k,)),
-    from the companions' status; the scheme is the one in force at each
-    sample, so that each stretch is read with its own parameters."""
+    """Per follower: (sysid, t, desired (k, 4), flown (k, 4), scheme (k,),
+    leaders (k, 2)), from the companions' status; the role is the one in
+    force at each sample, so that each stretch is read with its own
+    parameters."""
     status: dict[int, dict[str, dict[int, float]]] = {}
     for _, m in messages:
         if m.get_type() in ("NAMED_VALUE_FLOAT", "NAMED_VALUE_INT") and m.name in STATUS:
@@ -146,18 +147,20 @@ def follower_series(messages) -> list[tuple]:
         if not ms:
             continue
         scheme = np.array([int(series["role"][i]) for i in ms])
+        leaders = np.array([(series.get("lead1", {}).get(i, 0), series.get("lead2", {}).get(i, 0)) for i in ms])
         if not np.any(np.isin(scheme, (L_ALPHA, L_L))):  # the leader throughout, or no role yet
             continue
         t = np.array(ms) / 1000.0
         e = np.array([[series[k][i] for k in STATUS[:4]] for i in ms])
         d = np.array([[series[k][i] for k in STATUS[4:8]] for i in ms])
-        out.append((s, t, d, d + e, scheme))
+        out.append((s, t, d, d + e, scheme, leaders.astype(int)))
     return out
 
 
-def _stretches(scheme: np.ndarray) -> list[tuple[int, int]]:
-    """[start, end) index ranges of constant scheme."""
-    cut = [0, *(np.flatnonzero(scheme[1:] != scheme[:-1]) + 1).tolist(), scheme.size]
+def _stretches(role: np.ndarray) -> list[tuple[int, int]]:
+    """[start, end) index ranges of one role (rows of ``role`` equal)."""
+    change = np.any(role[1:] != role[:-1], axis=1) if len(role) > 1 else np.zeros(0, bool)
+    cut = [0, *(np.flatnonzero(change) + 1).tolist(), len(role)]
     return list(itertools.pairwise(cut))
 
 
@@ -181,8 +184,9 @@ def errors_plot(plt, messages):
     )
     if not followers:
         _nothing(axes[0, 0], "no follower reported its formation parameters")
-    for row, (s, t, desired, actual, scheme) in enumerate(followers):
-        parts = [(a, b, int(scheme[a])) for a, b in _stretches(scheme) if int(scheme[a]) in LABELS]
+    for row, (s, t, desired, actual, scheme, leaders) in enumerate(followers):
+        role = np.column_stack([scheme, leaders])
+        parts = [(a, b, int(scheme[a])) for a, b in _stretches(role) if int(scheme[a]) in LABELS]
         for j in range(4):
             ax = axes[row, j]
             names = []
@@ -191,8 +195,9 @@ def errors_plot(plt, messages):
                 if n:
                     ax.axvline(t[a], color="0.6", lw=0.8)
                 if j == 0:
+                    of = ", ".join(str(v) for v in leaders[a] if v > 0)
                     ax.annotate(
-                        SCHEME_NAMES.get(sc, str(sc)),
+                        SCHEME_NAMES.get(sc, str(sc)) + (f" of {of}" if of and sc != TRACK else ""),
                         (t[a], 1.0),
                         xycoords=("data", "axes fraction"),
                         fontsize=6,
@@ -251,7 +256,8 @@ def rows_plot(plt, tables: list[tuple[str, list[dict]]]):
         ax.set_title(label, fontsize=9)
         if not any(have):
             after = rows[0].get("after_s")
-            _nothing(ax, "nothing after convergence yet" + (f" (from t = {after:g} s)" if after is not None else ""))
+            _nothing(ax, "nothing after convergence yet" + (f"\n(from t = {after:g} s)" if after is not None else ""))
+            ax.set_yticks([])
         else:
             ax.legend(fontsize=7, loc="lower right")
         ax.grid(True, axis="y", lw=0.3)
