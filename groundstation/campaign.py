@@ -62,6 +62,10 @@ class CampaignError(ValueError):
     """A campaign that cannot start; the message says why."""
 
 
+FAULT_KINDS = ("exited", "silent", "simulator", "fault")
+WARNING_KINDS = ("hold", "failsafe", "re-init", "link lost", "refused", "controller error", "warning")
+
+
 def parse_seeds(text: str) -> list[int]:
     """``1-100``, ``7``, ``1,5,10-12``: the seeds, in order, each once."""
     seeds: list[int] = []
@@ -280,7 +284,14 @@ def flight_metrics(spec: FlightSpec, out: Path) -> dict:
 
     md = summary.get("min_distance") or {}
     events = summary.get("events", [])
-    problems = [e["what"] for e in events if " is back" not in e["what"]]
+    # Faults of the processes (an exit, a silence, the simulator's end), and
+    # the warnings they sent (holds, failsafes, re-inits, lost links,
+    # refusals); a companion's return, a command and a scheduled change are
+    # neither. A summary of an older flight has no kinds: its lines as before.
+    problems = [
+        e["what"] for e in events if e.get("kind") in FAULT_KINDS or ("kind" not in e and " is back" not in e["what"])
+    ]
+    warnings = [e for e in events if e.get("kind") in WARNING_KINDS]
     helis = summary.get("helicopters", {}).values()
     row.update(
         {
@@ -295,7 +306,8 @@ def flight_metrics(spec: FlightSpec, out: Path) -> dict:
             "lockstep_misses": summary.get("lockstep_misses", 0),
             "breaches": len(summary.get("breaches") or []),
             "failures": len(problems),
-            "events": problems,
+            "warnings": len(warnings),
+            "events": problems + [e["what"] for e in warnings],
             "followers": followers,
         }
     )
@@ -317,6 +329,7 @@ ROW_COLUMNS = (
     "holds",
     "breaches",
     "failures",
+    "warnings",
     "lockstep_misses",
     "wall_s",
     "sim_to_wall",
@@ -336,6 +349,7 @@ TABLE = (
     ("holds", "holds", "{:.0f}"),
     ("breaches", "separation breaches", "{:.0f}"),
     ("failures", "failures (companion exits, silences, simulator exit)", "{:.0f}"),
+    ("warnings", "warnings (holds, failsafes, re-inits, lost links, refusals)", "{:.0f}"),
     ("wall_s", "wall time per flight [s]", "{:.1f}"),
 )
 

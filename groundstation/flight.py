@@ -750,7 +750,7 @@ def _fly(
                 bar.show(t_sim, max(finite) if finite else math.nan)
         code = procs["sitl"].poll()
         if code not in (None, 0) and not interrupted():
-            watch.event(t_sim, f"the simulator exited with code {code}; see {out_dir}/sitl.log")
+            watch.event(t_sim, f"the simulator exited with code {code}; see {out_dir}/sitl.log", kind="simulator")
         # Let the companions finish their last step and write their summaries,
         # still listening (after a simulator's death they report the lost link).
         deadline = time.monotonic() + 10
@@ -838,8 +838,8 @@ class FlightRecord:
     def command(self, t_s: float, what: dict, answers: dict[str, str]) -> None:
         self.commands.append({"t_s": round(t_s, 2), **what, "answers": answers})
 
-    def event(self, t_s: float, text: str) -> None:
-        self.events.append({"t_s": round(t_s, 2), "wall": time.time(), "sysid": None, "what": text})
+    def event(self, t_s: float, text: str, kind: str = "command") -> None:
+        self.events.append({"t_s": round(t_s, 2), "wall": time.time(), "sysid": None, "what": text, "kind": kind})
         print(f"heliform-gcs: t = {t_s:.1f} s: {text}", file=sys.stderr, flush=True)
 
     def scheduled(self, ch) -> None:
@@ -847,7 +847,7 @@ class FlightRecord:
         self.formation_flown(ch.at_s, ch.plan.target, "schedule", ch.plan)
         roles = {str(s): "timed role" for s in sorted(ch.plan.target.roles)}
         self.command(ch.at_s, {"command": "schedule", "formation": ch.file, "plan": plan_record(ch.plan)}, roles)
-        self.event(ch.at_s, f"scheduled change to {name}: {ch.plan.describe()}")
+        self.event(ch.at_s, f"scheduled change to {name}: {ch.plan.describe()}", kind="change")
 
     def read_commands(self, t_sim: float) -> dict[int, Role] | None:
         """New lines of commands.jsonl, stamped with the simulated time now;
@@ -882,6 +882,7 @@ class FlightRecord:
                     f"reconfigure to {Path(str(entry.get('formation'))).name} (stage {stage} of "
                     f"{plan.get('stages', 1)}, plan {plan.get('kind')}, closest pass "
                     f"{plan.get('closest_m', math.nan):.2f} m): {verdict}",
+                    kind="command",
                 )
                 if ok and stage == 1:
                     f = _formation_from_table(entry, plan)
@@ -890,7 +891,7 @@ class FlightRecord:
                         self.formations[-1]["plan"] = plan
                         roles = dict(f.roles)
             elif kind == "assign":
-                self.event(t_sim, f"assign to helicopter {entry.get('sysid')}: {verdict}")
+                self.event(t_sim, f"assign to helicopter {entry.get('sysid')}: {verdict}", kind="command")
         return roles
 
 
@@ -1012,8 +1013,8 @@ class GroupWatch:
         self.resending: set[int] = set()
         self.tty = False
 
-    def event(self, t_sim: float, text: str, sysid: int | None = None) -> None:
-        self.events.append({"t_s": round(t_sim, 2), "wall": time.time(), "sysid": sysid, "what": text})
+    def event(self, t_sim: float, text: str, sysid: int | None = None, kind: str = "fault") -> None:
+        self.events.append({"t_s": round(t_sim, 2), "wall": time.time(), "sysid": sysid, "what": text, "kind": kind})
         self.say(f"t = {t_sim:.1f} s: {text}")
 
     def say(self, text: str) -> None:
@@ -1039,7 +1040,7 @@ class GroupWatch:
         self.heard[s] = time.monotonic()
         if s in self.silent:
             self.silent.discard(s)
-            self.event(t_sim, f"companion {s} is back", s)
+            self.event(t_sim, f"companion {s} is back", s, kind="back")
 
     def status(self, m, t_sim: float) -> None:
         s, now = m.get_srcSystem(), time.monotonic()
@@ -1050,7 +1051,9 @@ class GroupWatch:
         elif now >= self.resend_at.get(s, 0.0):
             if s not in self.resending:
                 self.resending.add(s)
-                self.event(t_sim, f"companion {s} has no role (restarted?): sending its role again", s)
+                self.event(
+                    t_sim, f"companion {s} has no role (restarted?): sending its role again", s, kind="role again"
+                )
             self.resend_at[s] = now + 1.0
             # From where it hovers to its slot smoothly: the formation has
             # flown on, and a jump would pull its followers along in a surge.
@@ -1074,13 +1077,14 @@ class GroupWatch:
                     t_sim,
                     f"{name} exited ({how}); its vehicle falls back to hover-hold; see {self.out_dir}/{name}.log",
                     sysid,
+                    kind="exited",
                 )
         if over:
             return
         for s, heard in self.heard.items():
             if now - heard > self.SILENT_S and s not in self.silent and s not in finished:
                 self.silent.add(s)
-                self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s)
+                self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s, kind="silent")
 
 
 # The kinds of a warning's text, first match wins: what the summary's
