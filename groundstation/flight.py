@@ -1093,8 +1093,8 @@ TEXT_KINDS = (
     ("failsafe", ("failsafe", "no target for")),
     ("re-init", ("re-init",)),
     ("refused", ("refused",)),
-    ("link lost", ("link lost", "leader lost")),
-    ("hold", ("hold",)),
+    ("hold", ("hold",)),  # "hold: leader lost" is a hold; the leader's own link may be fine
+    ("link lost", ("link lost",)),
     ("controller error", ("controller error",)),
 )
 
