@@ -88,10 +88,46 @@ def test_reset_restarts_with_newton(params):
     assert st.initialized
 
 
-def test_paper_shift_option_runs_and_moves_u(params):
-    ctl, nodes, _, x = _setup(params, shift=True)
-    _, stats = _fly(ctl, params, nodes, x, 50)
-    assert all(s.ok for s in stats)
+def test_shift_moves_each_input_along_the_horizon():
+    """The paper's shift (Section IV-B), u_i <- u(tau_i + s dtau) with the
+    last step held, against numpy's linear interpolation of the same
+    sequence (exact: the same two-point weights)."""
+    from companion.core.cgmres.horizon import shift_core
+
+    rng = np.random.default_rng(3)
+    n_steps, nb = 12, 4
+    for steps in (0.0, 0.25, 1.0, 2.6, 11.5, 40.0):
+        U = rng.normal(size=n_steps * nb)
+        want = np.empty_like(U)
+        tau = np.minimum(np.arange(n_steps) + steps, n_steps - 1)
+        for k in range(nb):
+            want[k::nb] = np.interp(tau, np.arange(n_steps), U[k::nb])
+        got = U.copy()
+        shift_core(got, nb, steps)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-14, err_msg=f"steps {steps}")
+
+
+def test_paper_shift_option_moves_u_and_still_converges(params):
+    """With the shift on, the controller flies a different solution (the
+    option has an effect) and still brings the follower from 2.5 m off to
+    its slot: every update ok, the distance to the slot under a tenth of
+    the start's after 4 s (the unshifted one's is the reference)."""
+    from companion.core.formation import formation_output
+
+    def slot_error(x):
+        y, _ = formation_output(L_ALPHA, x, hover_trim(params).state[None], params, True)
+        return abs(y[0] - DESIRED[0]) + DESIRED[0] * abs(np.remainder(y[1] - DESIRED[1] + np.pi, 2 * np.pi) - np.pi)
+
+    ends, inputs = {}, {}
+    for shift in (True, False):
+        ctl, nodes, _, x = _setup(params, shift=shift)
+        start = slot_error(x)
+        x, stats = _fly(ctl, params, nodes, x, 400)
+        assert all(s.ok for s in stats), shift
+        ends[shift] = slot_error(x)
+        inputs[shift] = ctl.U.copy()
+        assert ends[shift] < 0.1 * start, (shift, ends[shift], start)
+    assert not np.allclose(inputs[True], inputs[False], rtol=0, atol=1e-9)
 
 
 def test_target_transition_moves_desired_smoothly(params):
