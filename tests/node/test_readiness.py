@@ -199,17 +199,25 @@ def test_bench_is_gone_with_a_pointer():
 
 def test_prepare_with_a_read_only_home_and_package(tmp_path):
     """``prepare`` compiles into the per-user cache, prints where and how fast,
-    and writes nothing beside the sources (HOME not writable)."""
+    and writes nothing beside the sources: the package is a copy mounted
+    read-only (a write there fails, for root too), the home cannot be
+    written."""
+    import shutil
+
+    from support.readonly import read_only
+
     # /proc refuses new folders to everyone, root included: a service user's
     # home. The cache must then go to a per-user folder in the temporary directory.
+    site = tmp_path / "site"
+    shutil.copytree(ROOT / "companion", site / "companion", ignore=shutil.ignore_patterns("__pycache__", "*.nb?"))
+    shutil.copytree(ROOT / "configs", site / "configs")  # as a source checkout has them beside the package
     tmp = tmp_path / "tmp"
     tmp.mkdir()
-    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR")}
-    env |= {"HOME": "/proc/heliform-no-home", "TMPDIR": str(tmp)}
-    env["PYTHONDONTWRITEBYTECODE"] = "1"  # Python's own .pyc files are not the question here
-    before = {p: p.stat().st_mtime_ns for p in (ROOT / "companion").rglob("*")}
+    env = {k: v for k, v in os.environ.items() if k not in ("XDG_CACHE_HOME", "NUMBA_CACHE_DIR", "PYTHONPATH")}
+    env |= {"HOME": "/proc/heliform-no-home", "TMPDIR": str(tmp), "PYTHONPATH": str(site)}
+    before = {p: p.stat().st_mtime_ns for p in site.rglob("*")}
     out = subprocess.run(
-        [sys.executable, "-m", "companion.cli", "prepare", "--updates", "50"],
+        read_only(site, [sys.executable, "-m", "companion.cli", "prepare", "--updates", "50"]),
         cwd=tmp_path,
         capture_output=True,
         text=True,
@@ -220,6 +228,6 @@ def test_prepare_with_a_read_only_home_and_package(tmp_path):
     assert "kernel cache" in out.stdout and "kernels ready in" in out.stdout
     for scheme in ("track", "l-alpha", "l-l"):
         assert any(line.strip().startswith(scheme) and "median" in line for line in out.stdout.splitlines())
-    after = {p: p.stat().st_mtime_ns for p in (ROOT / "companion").rglob("*")}
-    assert after == before  # no __pycache__ or numba index written beside the sources
+    after = {p: p.stat().st_mtime_ns for p in site.rglob("*")}
+    assert after == before  # nothing written beside the sources (it could not have been)
     assert any(tmp.glob("heliform-*/heliform-*/**/*.nbi")), list(tmp.rglob("*"))[:10]

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 from support.flight import free_block
+from support.readonly import read_only
 
 ROOT = Path(__file__).resolve().parents[2]
 PACKAGES = ("companion", "sim_backend", "groundstation")
@@ -53,10 +54,14 @@ def test_first_flight_on_an_empty_cache_from_a_read_only_install(tmp_path):
     env |= {"HOME": "/proc/heliform-no-home", "TMPDIR": str(tmp), "PYTHONPATH": str(pkg)}
     try:
         r = subprocess.run(
-            [
-                *(sys.executable, "-m", "groundstation.cli", "fly", "--duration", "5", "--out", str(run / "out")),
-                *("--base-port", str(free_block())),
-            ],
+            # Mounted read-only as well: the mode bits alone do not stop root.
+            read_only(
+                pkg,
+                [
+                    *(sys.executable, "-m", "groundstation.cli", "fly", "--duration", "5", "--out", str(run / "out")),
+                    *("--base-port", str(free_block())),
+                ],
+            ),
             cwd=run,
             env=env,
             capture_output=True,
