@@ -24,6 +24,19 @@ from companion.config.loader import load_heli_params
 from companion.core.params import HeliParams
 
 
+def pytest_collection_modifyitems(config, items):
+    """The board tests (an emulated aarch64 board: a ~450 MB download and
+    minutes of compiling) run only when asked for by name (``-m board``).
+    Not by ``addopts``' ``-m 'not board'``: a ``-m`` on the command line
+    (``-m "not slow"``) replaces that one, and would bring them in."""
+    if "board" in (config.getoption("markexpr") or ""):
+        return
+    board = [item for item in items if item.get_closest_marker("board") is not None]
+    if board:
+        config.hook.pytest_deselected(items=board)
+        items[:] = [item for item in items if item.get_closest_marker("board") is None]
+
+
 @pytest.fixture(scope="session")
 def params() -> HeliParams:
     """The shipped Ikarus ECO parameters."""
