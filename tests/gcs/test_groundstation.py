@@ -95,6 +95,15 @@ def test_paper_scenario_full_100_s(tmp_path):
         assert fe["during_gust"]["max_m"] < 0.3, s
         assert fe["after_gust"]["rms_m"] < 0.15, s
         assert fe["last_m"] < 0.15, s
+    # docs/autopilots.md's first column is this flight: within the noise
+    # that doc states (20 % or 5 mm), or it is stale.
+    from test_doc_tables import documented
+
+    phases = (("before_gust", "rms_m"), ("during_gust", "rms_m"), ("after_gust", "rms_m"), ("after_gust", "max_m"))
+    for s, doc in documented("px4 / actuators").items():
+        fe = summary["helicopters"][s]["formation_error"]
+        for (phase, key), want in zip(phases, doc, strict=True):
+            assert fe[phase][key] == pytest.approx(want, rel=0.2, abs=0.005), (s, phase, key, want)
 
 
 def _scenario_straight_calm(tmp_path: Path) -> Path:
