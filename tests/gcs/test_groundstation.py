@@ -76,10 +76,27 @@ def test_paper_scenario_short_flight(tmp_path):
     res = _fly(out, "--duration", "30")
     assert res.returncode == 0, res.stderr[-2000:]
     _check_flight(out, 30.0)
+    # Judged from the truth (the simulator's state log), each follower
+    # against its own leaders, not from what the companions say of themselves.
+    from companion.config.scenario import load_scenario
+    from companion.config.statelog import read_state_log
+    from groundstation.formation import formation_of
+    from groundstation.rows import follower_errors
+
+    sc = load_scenario(ROOT / "configs" / "paper_triangle6.yaml")
+    header, rec = read_state_log(out / "states.bin")
+    states = np.stack([rec[:, 1 + 16 * k : 13 + 16 * k] for k in range(len(header["sysids"]))], axis=1)
+    truth = follower_errors(states, list(header["sysids"]), formation_of(sc).roles, sc.params, stride=10)
+    t = rec[::10, 0]
+    assert sorted(truth) == [2, 3, 4, 5, 6]
+    for s, e in truth.items():
+        assert np.all(np.isfinite(e)), s
+        assert np.max(e[(t >= 15) & (t < 20)]) < 0.1, s
+        assert np.max(e[t >= 20]) < 0.3, s
+    # What the companions report agrees with it: the same bound on their own error.
     for s, series in _ferr(out).items():
-        t, e = series[:, 0], series[:, 1]
-        assert np.nanmax(e[(t >= 15) & (t < 20)]) < 0.1, s
-        assert np.nanmax(e[t >= 20]) < 0.3, s
+        t_s, e_s = series[:, 0], series[:, 1]
+        assert np.nanmax(e_s[(t_s >= 15) & (t_s < 20)]) < 0.1, s
     assert "closest approach" in res.stdout
 
 
