@@ -176,3 +176,19 @@ def test_rows_figure_says_there_is_nothing_after_convergence_yet(flown):
     texts = [t.get_text() for t in figures["rows.png"].axes[0].texts]
     assert any(t.startswith("nothing after convergence yet") for t in texts), texts
     assert summary["duration_s"] == DURATION
+
+
+def test_ideal_flag_flies_the_scenario_with_the_ideal_fleet(flown, tmp_path):
+    """``fly --ideal`` is the scenario with ``fleet: ideal`` (written by
+    ``scenario_with``, as fly writes it): the same states.bin, byte for byte."""
+    kind, out, _, _ = flown
+    if kind != "ideal":
+        pytest.skip("the ideal fleet's flight")
+    from companion.config.scenario import scenario_with
+
+    written = scenario_with(
+        load_scenario(ROOT / "configs" / "paper_triangle6.yaml"), {"fleet": "ideal"}, tmp_path / "i.yaml"
+    )
+    again = tmp_path / "run"
+    _fly(again, written.file)
+    assert (again / "states.bin").read_bytes() == (out / "states.bin").read_bytes()
