@@ -89,13 +89,18 @@ def test_real_fleet_clocks_origins_reboot_and_glitch(tmp_path):
     assert flying and max(flying) <= 10.5
     # The reboot and the glitch: bounded transients, no lost leader for good,
     # no separation breach.
-    after = real[:, 0] > GLITCH_S + 2.0
-    assert np.max(np.abs(e_real[~before, 0])) < 3.0 + 1.0  # at most the glitch's 3 m and a metre
+    t = real[:, 0]
+    # The glitch is held off by the state filter, not flown: a follower that
+    # flew its navigation's 3 m jump would be 3 m off its slot; measured
+    # 0.84 m at most from the glitch on, the tail of the leader's return
+    # after its reboot, which the glitch's start overlaps.
+    assert np.max(np.abs(e_real[t >= GLITCH_S, 0])) < 1.0
     sep = np.linalg.norm(real[:, 1:4] - real[:, 17:20], axis=1)
     assert sep.min() > 2.0
-    late = [a for t, a in ages if t > GLITCH_S + 1.0]
+    late = [a for ts, a in ages if ts > GLITCH_S + 1.0]
     assert late and max(late) <= 10.5  # the leader is back, on the group clock
-    assert np.max(np.abs(e_real[after, 0])) < np.max(np.abs(e_real[~before, 0]))  # recovering
+    # Back at its slot in the last second: within 0.2 m (measured 0.12 m).
+    assert np.max(np.abs(e_real[t >= END_S - 1.0, 0])) < 0.2
 
 
 def test_a_leader_without_gps_time_joins_the_group_clock_by_timesync(tmp_path):
@@ -122,4 +127,6 @@ def test_a_leader_without_gps_time_joins_the_group_clock_by_timesync(tmp_path):
     # most, not the minutes between the boards; and the formation converges.
     assert ages and max(a for t, a in ages if t > 0.5) <= 10.5
     assert follower["counters"].get("holds", 0) == 0
-    assert abs(e[-1, 0]) < abs(e[0, 0])
+    # Converging: from the start's 0.89 m short of its 4 m lever to within
+    # 5 cm of it after 3 s (measured 0.7 cm, 0.08 m of height still to go).
+    assert abs(e[0, 0]) > 0.5 and abs(e[-1, 0]) < 0.05, (e[0], e[-1])
