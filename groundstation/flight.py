@@ -24,18 +24,16 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from companion.config.scenario import Scenario
-from companion.mav.codec import Codec, mav, split_frames
+from companion.mav.codec import mav, split_frames
 from companion.mav.link import AddressError
 from companion.mav.protocol import (
     COMPANION_COMPID,
     COMPANION_PORT_OFFSET,
-    GCS_SYSID,
     ROLE_COMMAND,
     Role,
     role_to_command,
@@ -43,8 +41,8 @@ from companion.mav.protocol import (
 from companion.mav.signing import Signing, load_signing_key
 from groundstation import launch
 from groundstation.formation import Formation
+from groundstation.router import GroundLink
 
-GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER  # 190
 REJOIN_S = 10.0  # a restarted companion's way back to its slot
 RUNS = Path("runs")
 
@@ -86,78 +84,6 @@ def parse_gcs_out(text: str | None) -> tuple[str, int] | None:
             "(a ground station listening with udpin:HOST:PORT), or none"
         )
     return addr.sockaddr
-
-
-@dataclass
-class GroundLink:
-    """The ground station's socket: receives telemetry and status, sends
-    commands. With ``forward`` every datagram that decodes is copied there
-    as it came (the flight's telemetry for a user's ground station), except
-    what comes from that address itself."""
-
-    tlog: TlogWriter | None
-    port: int = 0  # 0: a port the system picks, which is never taken
-    signing: Signing | None = None
-    # 127.0.0.1 for a flight on this machine; "0.0.0.0" to reach other hosts
-    # (a socket bound to loopback cannot send off the machine).
-    bind_host: str = "127.0.0.1"
-    forward: tuple[str, int] | None = None
-    sock: socket.socket = field(init=False)
-    codec: Codec = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            self.sock.bind((self.bind_host, self.port))
-        except OSError as exc:
-            self.sock.close()
-            raise AddressError(
-                f"cannot open the ground station's UDP socket on {self.bind_host}:{self.port}: {exc.strerror or exc}"
-            ) from None
-        self.sock.setblocking(False)
-        self.forwarded = 0
-        self.port = self.sock.getsockname()[1]
-        self.codec = Codec(GCS_SYSID, GCS_COMPID, self.signing)
-
-    def send(self, msg, addr: tuple[str, int]) -> None:
-        data = self.codec.encode(msg)
-        if self.tlog is not None:
-            self.tlog.write(data)
-        with contextlib.suppress(OSError):
-            self.sock.sendto(data, addr)
-
-    def drain(self, timeout: float = 0.0) -> list:
-        import select
-
-        out = []
-        end = time.monotonic() + timeout
-        while True:
-            remaining = max(end - time.monotonic(), 0.0)
-            ready, _, _ = select.select([self.sock], [], [], remaining)
-            if not ready:
-                return out
-            for _ in range(1000):
-                try:
-                    data, addr = self.sock.recvfrom(65535)
-                except (BlockingIOError, InterruptedError):
-                    break
-                except OSError:  # an ICMP error of an earlier send (nobody at the forward address)
-                    continue
-                msgs = self.codec.decode(data)
-                if msgs and self.forward is not None and addr != self.forward:
-                    with contextlib.suppress(OSError):  # a watcher that is not there costs nothing
-                        self.sock.sendto(data, self.forward)
-                        self.forwarded += 1
-                if self.tlog is not None and msgs:
-                    # The frames that decoded, not the datagram: garbage in
-                    # the log would end every reader at the first bad record.
-                    self.tlog.write(b"".join(bytes(m.get_msgbuf()) for m in msgs))
-                out.extend(msgs)
-            if time.monotonic() >= end:
-                return out
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 NO_ANSWER = -1  # assign_roles: the companion never acknowledged (gone, or silent)
@@ -546,8 +472,11 @@ def _fly(
         if allow_unsigned_readonly:
             child_signing.append("--allow-unsigned-readonly")
     # On a port the system picks: UDP 14550 stays free for the user's own
-    # ground station, which gets a copy of the telemetry (``forward``).
-    link = GroundLink(tlog, 0, signing, forward=forward)
+    # ground station, which it routes to and from (``forward``); the
+    # commands that come from there are events of the flight.
+    events: list[dict] = []
+    vehicle_clock = not (scenario.fleet.realism and scenario.fleet.clocks)
+    link = GroundLink(tlog, 0, signing, forward=forward, events=events, vehicle_clock=vehicle_clock)
     py = sys.executable
     env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
     procs: dict[str, subprocess.Popen] = {}
@@ -591,7 +520,6 @@ def _fly(
     def companion(s: int) -> subprocess.Popen:
         return procs[f"companion{s}"]
 
-    events: list[dict] = []
     record = FlightRecord(out_dir, events)
     record.formation_flown(0.0, formation, "scenario")
     timed_args: list[str] = []
@@ -781,8 +709,8 @@ def _fly(
     )
     summary["group_frame"] = flight_info["group_frame"]
     summary["ground_station_codec"] = dict(link.codec.counters)  # what it received and rejected
-    # The copy for a user's ground station: where, and how many datagrams.
-    summary["gcs_out"] = {"address": flight_info["gcs_out"], "datagrams": link.forwarded}
+    # The user's ground station: where, how many datagrams went there, what came from there.
+    summary["gcs_out"] = link.record(flight_info["gcs_out"])
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
