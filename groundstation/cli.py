@@ -71,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--gcs-out",
         default=None,
         metavar="ADDR",
-        help="a copy of the flight's telemetry for your ground station (default udpout:127.0.0.1:14550, "
-        "where MAVProxy's --master=udpin:127.0.0.1:14550 listens; none: no copy)",
+        help="your ground station, routed to and from the flight: its telemetry there, the ground station's "
+        "requests and commands to the vehicles and companions (default udpout:127.0.0.1:14550, "
+        "where MAVProxy's --master=udpin:127.0.0.1:14550 listens; none: no ground station)",
     )
     fly.add_argument(
         "--ideal",

@@ -37,9 +37,17 @@ READONLY_MSGIDS = frozenset(
         mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME,
         mavlink2.MAVLINK_MSG_ID_TIMESYNC,
         mavlink2.MAVLINK_MSG_ID_REQUEST_DATA_STREAM,
+        # Reading the mission, fence and rally lists (a ground station does on connect).
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_INT,
+        mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST,
     }
 )
 READONLY_COMMANDS = frozenset({mavlink2.MAV_CMD_REQUEST_MESSAGE, mavlink2.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
+# MAVLink FTP opcodes that only read (list, open read-only, read, CRC, end a
+# session): a ground station fetches its parameters this way first, and an
+# answer (a NAK where FTP is not served) spares it a time-out.
+READONLY_FTP_OPCODES = frozenset({0, 1, 3, 4, 5, 14, 15})
 
 
 def signing_timestamp(now: float | None = None) -> int:
@@ -131,6 +139,8 @@ def is_readonly(m: Any) -> bool:
         return True
     if msgid in (mavlink2.MAVLINK_MSG_ID_COMMAND_LONG, mavlink2.MAVLINK_MSG_ID_COMMAND_INT):
         return m.command in READONLY_COMMANDS
+    if msgid == mavlink2.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL:
+        return len(m.payload) > 3 and m.payload[3] in READONLY_FTP_OPCODES
     return False
 
 

@@ -153,14 +153,23 @@ def test_read_only_policy_lets_unsigned_requests_in_but_not_commands():
     plain = Codec(255, 190)
     hb = mav.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
     req = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0)
-    for msg in (hb, req, mav.MAVLink_param_request_list_message(1, 1)):
+    missions = mav.MAVLink_mission_request_list_message(1, 1, 0)
+
+    def ftp(opcode: int):
+        return mav.MAVLink_file_transfer_protocol_message(0, 1, 1, [0, 0, 1, opcode] + [0] * 247)
+
+    # FTP's OpenFileRO and ReadFile read; its WriteFile and RemoveFile do not.
+    reads = (hb, req, mav.MAVLink_param_request_list_message(1, 1), missions, ftp(4), ftp(5))
+    for msg in reads:
         assert len(rx.decode(plain.encode(msg))) == 1
     mode = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, 1, 2, 0, 0, 0, 0, 0)
     act = mav.MAVLink_set_actuator_control_target_message(0, 0, 1, 1, [0.0] * 8)
     interval = mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 331, 1e4, 0, 0, 0, 0, 0)
-    for msg in (arm(), mode, act, interval):
+    upload = mav.MAVLink_mission_count_message(1, 1, 3, 0)
+    writes = (arm(), mode, act, interval, upload, ftp(7), ftp(8))
+    for msg in writes:
         assert rx.decode(plain.encode(msg)) == []
-    assert rx.counters["unsigned_accepted"] == 3 and rx.counters["unsigned_rejected"] == 4
+    assert rx.counters["unsigned_accepted"] == len(reads) and rx.counters["unsigned_rejected"] == len(writes)
 
 
 # ---------------------------------------------------------------- the SITL

@@ -6,7 +6,6 @@ import asyncio
 import os
 import random
 import time
-import warnings
 from pathlib import Path
 
 import pytest
@@ -84,11 +83,10 @@ def test_mavproxy_shows_the_firmware_s_mode_names(name, tmp_path):
 
 
 def _mavsdk():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # the package's note on its new name
-        return pytest.importorskip("mavsdk")
+    return pytest.importorskip("mavsdk_grpc")
 
 
+@pytest.mark.filterwarnings("ignore:path is deprecated:DeprecationWarning")  # mavsdk_grpc finding its mavsdk_server
 def test_mavsdk_reads_a_px4_vehicle_and_its_offboard_holds_it():
     """MAVSDK-Python (mavsdk_server) connects to a px4-profile vehicle,
     reads position, attitude, armed and flight mode (HOLD, not UNKNOWN),
@@ -96,7 +94,7 @@ def test_mavsdk_reads_a_px4_vehicle_and_its_offboard_holds_it():
     at MPC_THR_HOVER) switch it to OFFBOARD and hold it: after 3 s within
     0.5 m of its height and 5 degrees of its attitude."""
     mavsdk = _mavsdk()
-    from mavsdk.offboard import AttitudeRate
+    from mavsdk_grpc.offboard import AttitudeRate
 
     port = random.randrange(30000, 40000)
     out = (parse_address(f"udpout:127.0.0.1:{port}"),)
