@@ -71,8 +71,9 @@ GCS_OUT_DEFAULT = "udpout:127.0.0.1:14550"  # where a user's ground station (MAV
 
 
 def parse_gcs_out(text: str | None) -> tuple[str, int] | None:
-    """``--gcs-out``: a ``udpout:HOST:PORT`` (or ``HOST:PORT``) that gets a
-    copy of the flight's telemetry, or ``none``; AddressError otherwise."""
+    """``--gcs-out``: a ``udpout:HOST:PORT`` (or ``HOST:PORT``) where a
+    user's ground station listens (routed to and from the flight), or
+    ``none``; AddressError otherwise."""
     from companion.mav.link import parse_address
 
     if text is None or text.strip().lower() == "none":
@@ -371,9 +372,9 @@ def fly(
     + N (AddressError when one is taken); by default a free block, the
     standard 14560 when it is free. ``say`` gets the one-line notes (the
     compile line, companions still loading); default: standard output.
-    ``gcs_out``: where a copy of the flight's telemetry goes (a user's
-    ground station; "none" or None: nowhere); the ground station itself
-    listens on a port the system picks. ``speedup``: a lockstep flight
+    ``gcs_out``: a user's ground station, routed to and from the flight
+    (groundstation/router.py; "none" or None: none); the ground station
+    itself listens on a port the system picks. ``speedup``: a lockstep flight
     paced at that many times real time (None: as fast as it goes).
     ``while_flying`` is called once the roles are assigned and the flight
     flies (every child started)."""
