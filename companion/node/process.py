@@ -94,6 +94,10 @@ ATTITUDE_LOOKAHEAD_S = 0.15
 # coming end the run quietly (its end, not a lost link).
 END_WINDOW_S = 0.5
 HOVER_THRUST_RETRY_S = 1.0  # wall seconds between reads of the hover-thrust parameter
+# Lockstep: after this long (wall) waiting for live leaders' states in one
+# step, a STATUSTEXT says whose (the ground station's watchdog reads it).
+LEADER_WAIT_REPORT_S = 2.0
+LEADER_WAIT_TEXT = "lockstep waits for"
 
 
 def open_sockets(options: CompanionOptions) -> tuple[Link, socket.socket]:
@@ -371,9 +375,15 @@ class Companion:
         if role.scheme == TRACK:
             return
         if t_us != self._step_us:  # a new step (the wait may run more than once in one)
-            self._prev_seen = self._step_seen if self._step_us is not None else {}
+            # The stamps seen at our previous step tell this step's states
+            # only if that step was the one just before: a companion whose
+            # vehicle was in its own hold (the simulator did not wait for it)
+            # or that lost states comes back steps behind its leaders.
+            follows = self._step_us is not None and 0 < t_us - self._step_us <= 1.5 * self.period * 1e6
+            self._prev_seen = self._step_seen if follows else {}
             self._step_us, self._step_seen = t_us, {}
         seen = self._prev_seen
+        began, told = time.monotonic(), False
         while not self._stop:
             missing = [s for s in role.leaders if not self._leader_current(s, t_us, seen)]
             if not missing:
@@ -398,6 +408,13 @@ class Companion:
             if not all(net.alive(s, now, wait_s) or (just_taken and s not in net.peer_heard) for s in missing):
                 self.sup.counters["lockstep_leader_misses"] += 1
                 return
+            if not told and now - began > LEADER_WAIT_REPORT_S:
+                # Live leaders whose state does not come hold the whole
+                # lockstep flight: say whom we wait for (the ground station's
+                # watchdog names it).
+                told = True
+                who = ",".join(str(s) for s in missing)
+                self.net.text(mav.MAV_SEVERITY_NOTICE, f"{LEADER_WAIT_TEXT} {who}'s state of t={self.vehicle.t:.2f} s")
             # The stream may not be asked for yet (the first step; a timed role's new leaders: now).
             net.subscribe(self.sup.wanted_leaders() | set(role.leaders), now, force=timed)
             self._heartbeat(now)  # alive to those who wait for us in turn
@@ -407,15 +424,19 @@ class Companion:
         """Lockstep: has leader s published its state of this step? Each leader
         publishes one state a step. On the group clock two vehicles' states
         of one step differ by their sampling and clock errors, so: newer than
-        the one seen at our previous step, if we saw one then; else not
-        older than ours by half a period. A leader two and a half periods
+        the one seen at our previous step, if we saw one then (the step just
+        before this one) and it was older than ours; else not older than
+        ours by half a period. A leader two and a half periods
         behind has no state of this step to come (it is not waited for)."""
         d = self.net.peers.get(s)
         if d is None:
             return False
         if self._skew_us and d.t_us < t_us - 5 * self._skew_us:
             return True
-        if s in seen:
+        # A leader already at this step (or beyond) when we saw it last has no
+        # newer state to come before we answer this one: waiting for one
+        # would hold the whole lockstep for ever.
+        if s in seen and seen[s] < t_us:
             return d.t_us > seen[s]
         return d.t_us >= t_us - self._skew_us
 
@@ -511,7 +532,7 @@ class Companion:
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
         if v.x is not None and v.alive(now, self.o.vehicle_timeout_s):
-            mode = sup.mode_request(now, v.meaning(), v.armed, net.peers)
+            mode = sup.mode_request(now, v.meaning(), v.armed, net.peers, v.streaming())
             if mode is not None:
                 if mode == OFFBOARD and not v.armed:
                     v.arm()  # only asked for when told to arm (Supervisor.may_arm)

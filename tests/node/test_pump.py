@@ -51,3 +51,60 @@ def test_the_wait_for_leaders_sleeps_while_a_vehicle_datagram_waits():
             companion.close()
     finally:
         vehicle.close()
+
+
+def test_a_follower_back_from_its_hold_does_not_wait_for_a_state_its_leader_has_sent():
+    """Lockstep after a hold: while a follower's vehicle flies its own hold,
+    the simulator does not wait for it, and its leader runs steps ahead. Back
+    in offboard, the follower's next step is one its leader had already
+    published when the follower last looked. The wait once asked for a state
+    newer than that one -- which the leader sends only after the simulator's
+    next step, which waits for the follower's command: the whole flight held
+    for ever (a scheduled formation change, t = 45 s and 56 s). The state of
+    this step it has is current; a newer one is still waited for."""
+    import threading
+
+    import numpy as np
+
+    from companion.mav.protocol import Role
+    from companion.node.control_step import LeaderData
+
+    options = CompanionOptions(
+        sysid=2,
+        vehicle=parse_address("udpout:127.0.0.1:9"),
+        listen=parse_address("udpin:127.0.0.1:0"),
+        network=(),
+        scenario=quiet_scenario(2),
+        lockstep=True,
+    )
+    companion = Companion(options, *open_sockets(options))
+    role = Role(1, (1,), (4.0, 3.14159, 0.0, 0.0))
+    x = np.zeros(12)
+    net, v = companion.net, companion.vehicle
+
+    def wait_at(t_us: int, timeout: float = 30.0) -> bool:
+        """Whether the wait for the leaders at our step t_us returned (within a bound)."""
+        v.t_us = t_us
+        net.peer_heard[1] = time.monotonic() + 3600.0  # alive throughout
+        th = threading.Thread(target=companion._wait_for_leaders, args=(role,))
+        th.start()
+        th.join(timeout)
+        return not th.is_alive()
+
+    try:
+        net.peers[1] = LeaderData(1_000_000, x)  # the leader ran ahead to t = 1.00 s
+        assert wait_at(990_000)  # our step 0.99 s: its state is newer
+        # Back from the hold: our step 1.00 s, the leader's state of 1.00 s is the one seen last.
+        assert wait_at(1_000_000)
+        # The next step: the leader's state of 1.01 s is still to come, and is waited for.
+        v.t_us = 1_010_000
+        th = threading.Thread(target=companion._wait_for_leaders, args=(role,))
+        th.start()
+        th.join(0.3)
+        assert th.is_alive()
+        net.peers[1] = LeaderData(1_010_000, x)
+        th.join(30.0)
+        assert not th.is_alive()
+    finally:
+        companion.stop()
+        companion.close()
