@@ -28,13 +28,28 @@ import time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
+FLY_EXIT_CODES = """exit codes:
+  0    the flight flew to its end
+  1    the flight could not go on (the simulator exited, a role was refused)
+  2    bad input (a scenario, formation, key file or argument), nothing flown
+  3    the flight flew, but two helicopters came closer than min_separation_m
+  4    simulated time stopped (a process stopped answering); the flight was ended, logs and summary kept
+  130  interrupted (Ctrl-C, SIGTERM); every process stopped, logs kept"""
+
+
 def build_parser() -> argparse.ArgumentParser:
     from companion.mav.signing import add_signing_arguments
 
     ap = argparse.ArgumentParser(prog="heliform-gcs", description="heliform ground station")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
 
-    fly = sub.add_parser("fly", help="fly a SITL formation flight end to end")
+    fly = sub.add_parser(
+        "fly",
+        help="fly a SITL formation flight end to end",
+        description="Fly a SITL formation flight end to end (docs/groundstation.md).",
+        epilog=FLY_EXIT_CODES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     fly.add_argument("scenario", nargs="?", help="scenario YAML (default: configs/paper_triangle6.yaml)")
     fly.add_argument("--out", metavar="DIR", help="run folder (default: a new folder under runs/)")
     fly.add_argument("--realtime", action="store_true", help="real-time clock instead of lockstep")
@@ -296,7 +311,15 @@ def _fly(args) -> int:
 
     signing_from_args(args)  # a bad key file fails here, before anything starts
     from groundstation.analysis import print_table
-    from groundstation.flight import EXIT_BREACH, GCS_OUT_DEFAULT, FlightError, fly, parse_gcs_out, run_folder
+    from groundstation.flight import (
+        EXIT_BREACH,
+        EXIT_STALLED,
+        GCS_OUT_DEFAULT,
+        FlightError,
+        fly,
+        parse_gcs_out,
+        run_folder,
+    )
     from groundstation.formation import formation_of
 
     scenario = load_scenario(args.scenario)
@@ -354,6 +377,14 @@ def _fly(args) -> int:
         return 130
     if any(e["what"].startswith("the simulator exited") for e in summary["events"]):
         return 1
+    if summary.get("stalled"):
+        stall = summary["stalled"]
+        print(
+            f"heliform-gcs: STALLED: simulated time stopped at t = {stall['t_s']:.2f} s: {stall['why']}; "
+            f"see {out / 'summary.json'}",
+            file=sys.stderr,
+        )
+        return EXIT_STALLED
     if summary.get("breach"):
         first = summary["breaches"][0]
         print(

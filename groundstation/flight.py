@@ -18,6 +18,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -69,6 +70,7 @@ class TlogWriter:
 
 
 EXIT_BREACH = 3  # fly's exit code for a flight that flew but came closer than min_separation_m
+EXIT_STALLED = 4  # fly's exit code for a flight ended because its simulated time stopped (StallWatch)
 GCS_OUT_DEFAULT = "udpout:127.0.0.1:14550"  # where a user's ground station (MAVProxy, QGroundControl) listens
 
 
@@ -600,6 +602,7 @@ def _fly(
         for ch in changes:
             say(f"scheduled at {ch.at_s:g} s: {Path(ch.file).name}: {ch.plan.describe()}")
     pending_changes = list(changes)
+    stalled: dict | None = None  # where simulated time stopped, and why (StallWatch)
     try:
         sitl = [
             py,
@@ -706,6 +709,12 @@ def _fly(
         vehicle_clock = not (scenario.fleet.realism and scenario.fleet.clocks)
         watch = GroupWatch(formation.roles, comp_addr, link, events, out_dir)
         watch.tty = bar is not None and bar.tty
+        from companion.mav.autopilots import profile_named
+
+        profile = profile_named(scenario.autopilot)
+        # A paced flight reports its position at 10 Hz of simulated time: at
+        # a low speedup that is seconds of wall time apart.
+        stall = StallWatch(procs, scenario.sysids, 0.0 if speedup is None else 0.2 / speedup)
         next_look = 0.0
         while procs["sitl"].poll() is None and not interrupted():
             while pending_changes and t_sim >= pending_changes[0].at_s:
@@ -725,7 +734,10 @@ def _fly(
                     continue
                 if m.get_srcComponent() != COMPANION_COMPID:
                     if kind == "STATUSTEXT":
+                        stall.text(m)
                         watch.text(m, t_sim)
+                    elif kind == "HEARTBEAT" and m.type != mav.MAV_TYPE_GCS:
+                        stall.modes[m.get_srcSystem()] = profile.meaning(m.custom_mode)
                     continue
                 if kind.startswith("NAMED_VALUE"):
                     t_sim = max(t_sim, m.time_boot_ms / 1000.0)
@@ -735,12 +747,24 @@ def _fly(
                 elif kind == "NAMED_VALUE_INT":
                     watch.status(m, t_sim)
                 elif kind == "STATUSTEXT":
+                    stall.text(m)
                     watch.text(m, t_sim)
             # A companion that dies does not end the flight: its vehicle falls
             # back to its own hover-hold, its followers hold, and a restarted
             # one gets its role again (GroupWatch). At the end of the flight
             # the companions stop on their own: no silence is judged then.
             watch.check(procs, t_sim, over=t_sim >= duration - END_MARGIN_S)
+            # Simulated time that stops: said within seconds, then the end of
+            # the flight (lockstep would otherwise wait for ever).
+            stall.advanced(t_sim)
+            if stall.check(lambda text, t=t_sim: watch.event(t, text)):
+                stalled = {"t_s": round(stall.t, 3), "why": stall.why, "wall_s": round(stall.bounds()[1], 1)}
+                watch.event(
+                    t_sim,
+                    f"ending the flight: simulated time stopped at t = {stall.t:.2f} s for {stall.bounds()[1]:g} s "
+                    f"(exit {EXIT_STALLED})",
+                )
+                break
             if bar is not None:
                 finite = [v for v in errs.values() if math.isfinite(v)]
                 bar.show(t_sim, max(finite) if finite else math.nan)
@@ -749,7 +773,7 @@ def _fly(
             watch.event(t_sim, f"the simulator exited with code {code}; see {out_dir}/sitl.log")
         # Let the companions finish their last step and write their summaries,
         # still listening (after a simulator's death they report the lost link).
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + (0 if stalled else 10)  # a stalled flight's companions finish nothing
         companions = [p for name, p in procs.items() if name != "sitl"]
         while not interrupted() and time.monotonic() < deadline and any(p.poll() is None for p in companions):
             for m in link.drain(0.2):
@@ -777,6 +801,7 @@ def _fly(
     # The copy for a user's ground station: where, and how many datagrams.
     summary["gcs_out"] = {"address": flight_info["gcs_out"], "datagrams": link.forwarded}
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
+    summary["stalled"] = stalled  # None, or where simulated time stopped and why (fly exits EXIT_STALLED)
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
 
@@ -1069,6 +1094,145 @@ class GroupWatch:
                 self.event(t_sim, f"companion {s} silent for {self.SILENT_S:g} s", s)
 
 
+def process_state(proc: subprocess.Popen | None) -> str:
+    """A child's state in words, from /proc (Linux): "stopped" (SIGSTOP),
+    "running", "sleeping", "exited (code N)", or "unknown"."""
+    if proc is None:
+        return "unknown"
+    code = proc.poll()
+    if code is not None:
+        return f"exited (code {code})"
+    try:
+        state = Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return "unknown"
+    return {"T": "stopped", "t": "stopped", "R": "running", "S": "sleeping", "D": "waiting on I/O", "Z": "exited"}.get(
+        state, "unknown"
+    )
+
+
+# The wait texts of the simulator and the companions (they say whose command
+# or state a lockstep step waits for once it takes a while).
+SIM_WAIT_RE = re.compile(r"lockstep waits for its command of t=(?P<t>[-0-9.]+) s")
+SIM_LOAD_RE = re.compile(r"lockstep waits for its companion back at t=(?P<t>[-0-9.]+) s")
+LEADER_WAIT_RE = re.compile(r"lockstep waits for (?P<who>[0-9,]+)'s state of t=(?P<t>[-0-9.]+) s")
+
+
+class StallWatch:
+    """The flight's watchdog: simulated time that stops advancing.
+
+    Lockstep waits for a live companion however long its step takes (a
+    machine's speed must not change a step's numbers), so a process that
+    stops answering while alive -- or a stopped simulator -- would hold the
+    flight for ever. After ``NOTE_S`` of wall time without a new simulated
+    time the ground station says which process it waits for and why, from
+    what the simulator and the companions said about their waits and what
+    /proc says of the processes; after ``END_S`` it ends the flight
+    (``EXIT_STALLED``). Before the first step (the start gate holds t = 0
+    until every vehicle is in offboard) the bounds are ``START_S`` longer."""
+
+    NOTE_S = 5.0  # longer than the simulator's own wait for a silent companion (2.5 s + 0.5 s)
+    END_S = 15.0
+    START_S = 30.0
+
+    def __init__(self, procs: dict[str, subprocess.Popen], sysids, slow_s: float = 0.0) -> None:
+        self.procs = procs
+        self.sysids = tuple(sysids)
+        self.slow_s = slow_s  # a paced flight's wall seconds between two of its position reports
+        self.t = 0.0
+        self.since = time.monotonic()
+        self.noted = False
+        self.sim_waits: dict[int, tuple[float, float]] = {}  # vehicle -> (step t, wall) the simulator waits at
+        self.sim_loads: dict[int, tuple[float, float]] = {}  # ... for its companion that came back (restarted)
+        self.leader_waits: dict[int, tuple[str, float, float]] = {}  # companion -> (leaders, step t, wall)
+        self.modes: dict[int, str | None] = {}  # each vehicle's mode, by meaning (OFFBOARD, HOLD, ...)
+        self.why = ""
+
+    def advanced(self, t_sim: float) -> None:
+        if t_sim > self.t:
+            self.t, self.since, self.noted = t_sim, time.monotonic(), False
+
+    def text(self, m) -> None:
+        """A STATUSTEXT of the group: the waits the simulator and the companions report."""
+        text, s, now = m.text, m.get_srcSystem(), time.monotonic()
+        if m.get_srcComponent() == COMPANION_COMPID:
+            hit = LEADER_WAIT_RE.search(text)
+            if hit:
+                self.leader_waits[s] = (hit["who"], float(hit["t"]), now)
+        else:
+            hit = SIM_WAIT_RE.search(text)
+            if hit:
+                self.sim_waits[s] = (float(hit["t"]), now)
+            hit = SIM_LOAD_RE.search(text)
+            if hit:
+                self.sim_loads[s] = (float(hit["t"]), now)
+
+    def _recent(self, waits: dict) -> list[int]:
+        """The processes that reported a wait during this stall."""
+        return sorted(s for s, v in waits.items() if v[-1] >= self.since - 1.0)
+
+    def bounds(self) -> tuple[float, float]:
+        # At the start gate, or while a restarted companion loads its kernels
+        # (the simulator holds for it), loading on a busy board takes long.
+        loading = self.t <= 0.0 or bool(self._recent(self.sim_loads))
+        extra = self.slow_s + (self.START_S if loading else 0.0)
+        return self.NOTE_S + extra, self.END_S + extra
+
+    def check(self, say: Callable[[str], None]) -> bool:
+        """True when the flight has stalled for ``END_S`` (end it); says why once after ``NOTE_S``."""
+        stalled = time.monotonic() - self.since
+        note_s, end_s = self.bounds()
+        if stalled >= note_s and not self.noted:
+            self.noted = True
+            self.why = self.diagnose()
+            say(f"simulated time has not advanced for {stalled:.0f} s (t = {self.t:.2f} s): {self.why}")
+        return stalled >= end_s
+
+    def _companion(self, s: int) -> str:
+        p = self.procs.get(f"companion{s}")
+        return f"companion {s}" + (f" (pid {p.pid}, {process_state(p)})" if p is not None else "")
+
+    def diagnose(self) -> str:
+        """Which process the flight waits for, and why, in words."""
+        sitl = self.procs.get("sitl")
+        state = process_state(sitl)
+        if state == "stopped":
+            return f"the simulator (pid {sitl.pid}) is stopped (SIGSTOP?): nothing steps the world"
+        recent = self.since - 1.0
+        waited = self._recent(self.sim_waits)
+        loads = self._recent(self.sim_loads)
+        if loads and not waited:
+            return "the simulator waits for " + ", ".join(
+                f"{self._companion(s)}, which came back (restarted) and loads its kernels or has no role yet"
+                for s in loads
+            )
+        if not waited:
+            if self.t <= 0.0:
+                pending = [s for s in self.sysids if self.modes.get(s) != "offboard"]
+                if pending:
+                    return (
+                        "the simulator holds t = 0 at its start gate until every vehicle is in offboard; not yet: "
+                        + ", ".join(f"vehicle {s} ({self._companion(s)})" for s in pending)
+                    )
+            where = f"pid {sitl.pid}, {state}" if sitl is not None else state
+            return f"the simulator ({where}) says nothing of what it waits for"
+        parts = []
+        for s in waited:
+            line = f"the simulator waits for {self._companion(s)}'s command of t = {self.sim_waits[s][0]:.2f} s"
+            chain, seen = s, {s}
+            while chain in self.leader_waits and self.leader_waits[chain][2] >= recent:
+                who = self.leader_waits[chain][0]
+                leaders = [int(w) for w in who.split(",") if w]
+                line += ", which waits for the state of " + " and ".join(self._companion(x) for x in leaders)
+                nxt = [x for x in leaders if x not in seen]
+                if not nxt:
+                    break
+                chain = nxt[0]
+                seen.add(chain)
+            parts.append(line)
+        return "; ".join(parts)
+
+
 class FlightError(RuntimeError):
     """The flight could not go on; the message says why."""
 
@@ -1079,6 +1243,9 @@ def stop_all(procs: dict[str, subprocess.Popen]) -> None:
         if p.poll() is None:
             try:
                 os.killpg(p.pid, signal.SIGTERM)
+                # A stopped process (SIGSTOP: a stalled flight) handles its
+                # SIGTERM, and writes its summary, only once it runs again.
+                os.killpg(p.pid, signal.SIGCONT)
             except (ProcessLookupError, PermissionError):
                 p.terminate()
     end = time.monotonic() + 10

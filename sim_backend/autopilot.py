@@ -200,6 +200,7 @@ class FirmwareAutopilot(Autopilot):
             if lost_to != PX4_LAND:
                 self.hold_custom = lost_to
             self.counters["failsafe_entries"] += 1
+            self.failsafes.append((t, self.command_t))
             self._text(
                 "warning",
                 f"failsafe: offboard lost for {self.failsafe_timeout_s:g} s, {fw.profile.mode_name(lost_to)}",

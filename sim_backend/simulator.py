@@ -45,6 +45,11 @@ COMPANION_LIVENESS_S = 2.5
 # Lockstep repeats a step's states after this long at the earliest (then
 # twice as long each time) while a live companion's command is missing.
 REPEAT_MIN_S = 0.5
+# Lockstep says whose command it still waits for after this long (wall) in one step.
+WAIT_REPORT_S = 2.0
+# Lockstep waits this long (wall) at most for a companion that came back
+# (restarted) and has loaded its kernels to be given its role again.
+RETURN_ROLE_WAIT_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -194,20 +199,38 @@ class Simulator:
         next_repeat = start + repeat_every
         self._pump(0.0)
         waiting = [v for v in self.vehicles if v.awaiting(t_us)]
+        for v in waiting:
+            if v.lockstep_dropped:  # its companion is known silent: the step goes on without its command
+                v.counters["lockstep_misses"] += 1
+        waiting = [v for v in waiting if not v.lockstep_dropped]
+        reported = False
         while waiting:
             now = time.monotonic()
             # A live companion is waited for however long its step takes; a
-            # silent one (gone, or never heard) for lockstep_timeout_s.
+            # silent one (gone, or never heard) for lockstep_timeout_s, and
+            # then not again until it commands again: a dead companion costs
+            # one wait, not one per step, and its vehicle's offboard-loss
+            # failsafe follows in simulated time. One that says it has no
+            # role (just restarted) commands nothing: not waited for.
             late = [
                 v
                 for v in waiting
-                if now - v.companion_heard >= COMPANION_LIVENESS_S and now - start > self.options.lockstep_timeout_s
+                if v.companion_idle
+                or (now - v.companion_heard >= COMPANION_LIVENESS_S and now - start > self.options.lockstep_timeout_s)
             ]
             for v in late:
                 v.counters["lockstep_misses"] += 1
+                v.drop_from_lockstep()
             waiting = [v for v in waiting if v not in late]
             if not waiting:
                 break
+            if not reported and now - start > WAIT_REPORT_S:
+                # A live companion that does not answer holds the whole
+                # flight: say whose command is missing (the ground station's
+                # watchdog names it).
+                reported = True
+                for v in waiting:
+                    v.report_wait(self.t)
             if now >= next_repeat and any(now - v.companion_heard < COMPANION_LIVENESS_S for v in waiting):
                 # Still waiting for a live companion: a datagram may have been
                 # lost (the state, a command, or a leader's state a follower
@@ -222,6 +245,8 @@ class Simulator:
                     v.repeat_state()
             self._pump(0.05)
             waiting = [v for v in waiting if v.awaiting(t_us)]
+        if self._gate_open:
+            self._hold_for_returning()
         if not self._gate_open:
             now = time.monotonic()
             pending = [v for v in self.vehicles if v.mode != OFFBOARD]
@@ -252,6 +277,26 @@ class Simulator:
         self._physics(defer_log=True)
         if self.options.speedup is not None:
             self._pace()
+
+    def _hold_for_returning(self) -> None:
+        """Lockstep: a companion that comes back after a drop (restarted) is
+        waited for while it loads its kernels, and then for up to
+        RETURN_ROLE_WAIT_S while it has no role yet (a ground station gives
+        it its role again; a flight without one must not wait for ever), as
+        the start gate waits at t = 0: how fast a process restarts on a
+        machine does not decide how much simulated time passes meanwhile."""
+        start = time.monotonic()
+        reported = False
+        while not self._stop.is_set():
+            now = time.monotonic()
+            back = [v for v in self.vehicles if v.returning(now, COMPANION_LIVENESS_S, RETURN_ROLE_WAIT_S)]
+            if not back:
+                return
+            if not reported and now - start > WAIT_REPORT_S:
+                reported = True
+                for v in back:
+                    v.report_wait(self.t, loading=True)
+            self._pump(0.05)
 
     # Paced lockstep: this far behind its pace (wall s), a flight takes the
     # new pace from where it is instead of racing to catch up.
@@ -348,6 +393,12 @@ class Simulator:
             "cpu_s": time.process_time(),
             "counters": dict(self.counters),
             "vehicles": per_vehicle,
+            # In simulated seconds: each offboard-loss failsafe and the last
+            # command before it; each stretch flown without a silent companion.
+            "failsafes": {
+                v.sysid: [{"t_s": t, "last_command_t_s": c} for t, c in v.autopilot.failsafes] for v in self.vehicles
+            },
+            "lockstep_drops": {v.sysid: list(v.lockstep_drops) for v in self.vehicles},
         } | ({"cpu_phases_s": self.perf.totals()} if self.perf.enabled else {})
 
     def close(self) -> None:

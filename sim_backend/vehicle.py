@@ -96,6 +96,10 @@ MISSION_TYPES = (
     mav.MAV_MISSION_TYPE_RALLY,
 )
 _REPORTED: set[str] = set()
+# What a vehicle says when lockstep waits long for its companion's command
+# (the ground station's watchdog reads it).
+LOCKSTEP_WAIT_TEXT = "lockstep waits for its command of"
+LOCKSTEP_LOAD_TEXT = "lockstep waits for its companion back at"
 
 
 @dataclass
@@ -203,6 +207,17 @@ class SimVehicle:
         self.command_stamp_us = -1
         self.companion_heard = -math.inf  # wall time of the last frame from this vehicle's companion
         self.companion_booting = False  # its last HEARTBEAT said MAV_STATE_BOOT: still loading its kernels
+        # Its last HEARTBEAT said it has no role (BOOT or STANDBY: a companion
+        # just restarted) and no command came since: it commands nothing, and
+        # lockstep does not wait for it.
+        self.companion_idle = False
+        # Lockstep stepped without this vehicle's command (its companion fell
+        # silent): later steps do not wait for it until a command comes again.
+        self.lockstep_dropped = False
+        self.lockstep_drops: list[dict] = []  # each drop: from when, back when (simulated s)
+        # After a drop: wall time its companion was last heard loading (BOOT),
+        # or first heard at all (a restarted companion).
+        self.returned_wall: float | None = None
 
     # ------------------------------------------------------------ the world's view
 
@@ -290,6 +305,9 @@ class SimVehicle:
             ours = self._heard(msg.get_srcSystem(), msg.get_srcComponent(), addr, t)
             if ours and msg.get_type() == "HEARTBEAT":
                 self.companion_booting = msg.system_status == mav.MAV_STATE_BOOT
+                self.companion_idle = msg.system_status in (mav.MAV_STATE_BOOT, mav.MAV_STATE_STANDBY)
+                if self.lockstep_dropped and (self.companion_booting or self.returned_wall is None):
+                    self.returned_wall = self.companion_heard
             self._guarded(msg.get_type(), self._dispatch, msg, addr, t)
 
     def _heard(self, src: int, comp: int, addr: tuple[str, int], t: float) -> bool:
@@ -407,15 +425,43 @@ class SimVehicle:
             # As the firmware (no handler): ignored. The step counts as
             # answered, so that lockstep does not wait for a command that
             # can never come.
-            self.command_stamp_us = int(time_usec)
+            self._answered(int(time_usec))
             self.counters["ignored_actuator_controls"] += 1
             return
         u, saturated = controls_to_input(controls, self.nominal)
         if saturated:
             self.counters["saturated"] += 1
-        self.command_stamp_us = int(time_usec)
+        self._answered(int(time_usec))
         self.counters["actuator_commands"] += 1
         self.world.command(self.index, u)
+
+    def _answered(self, stamp_us: int) -> None:
+        """A set-point that answers a step (stamped ``stamp_us``): the
+        companion commands, and lockstep waits for it again."""
+        self.command_stamp_us = stamp_us
+        self.companion_idle = False
+        if self.lockstep_dropped:
+            self.lockstep_dropped = False
+            self.lockstep_drops[-1]["back_t_s"] = self.t
+            self.counters["lockstep_rejoins"] += 1
+
+    def drop_from_lockstep(self) -> None:
+        """Lockstep stepped without this vehicle's command: its companion is
+        silent (or says it commands nothing). Not waited for again until a
+        command comes (``_answered``)."""
+        if not self.lockstep_dropped:
+            self.lockstep_dropped = True
+            self.returned_wall = None
+            self.lockstep_drops.append({"t_s": self.t, "back_t_s": None})
+            self.counters["lockstep_drops"] += 1
+
+    def returning(self, now: float, liveness_s: float, role_wait_s: float) -> bool:
+        """Lockstep: is this vehicle's companion coming back after a drop
+        -- alive and loading its kernels (BOOT), or ready without a role yet
+        (STANDBY) for less than ``role_wait_s`` since it finished loading?"""
+        if not self.lockstep_dropped or now - self.companion_heard >= liveness_s or self.returned_wall is None:
+            return False
+        return self.companion_booting or (self.companion_idle and now - self.returned_wall < role_wait_s)
 
     def _attitude_target(self, msg) -> None:
         """SET_ATTITUDE_TARGET: the attitude loop's set-point (``attitude_loop.py``)."""
@@ -459,7 +505,7 @@ class SimVehicle:
         if thrust is not None and not 0.0 <= thrust <= 1.0:
             self.counters["saturated"] += 1
         if stamped:
-            self.command_stamp_us = stamp_us
+            self._answered(stamp_us)
         if not self.firmware.offboard_needs_stream and self.mode != OFFBOARD:
             self.counters["ignored_setpoints"] += 1  # ArduPilot takes attitude targets in GUIDED only
             return
@@ -683,6 +729,16 @@ class SimVehicle:
         solved with the same command again (docs/sitl.md)."""
         self._send(self._frame("ATTITUDE") + self._frame("LOCAL_POSITION_NED"), list(self.peers))
         self.counters["lockstep_repeats"] += 1
+
+    def report_wait(self, t: float, loading: bool = False) -> None:
+        """Lockstep: tell the ground stations (--out) that this step waits
+        for this vehicle's command, or for its companion that comes back
+        (``loading``) (STATUSTEXT, NOTICE)."""
+        text = f"{LOCKSTEP_LOAD_TEXT if loading else LOCKSTEP_WAIT_TEXT} t={t:.2f} s"
+        self._send(
+            self.codec.encode(mav.MAVLink_statustext_message(mav.MAV_SEVERITY_NOTICE, text.encode())),
+            [a.sockaddr for a in self.outs],
+        )
 
     def _frame(self, name: str) -> bytes:
         """The encoded stream message; the two sent at the control rate take

@@ -134,6 +134,9 @@ class Autopilot:
         self.on_ground = bool(x[2] >= ground_down_m)
         self.counters: Counter[str] = Counter()
         self.texts: deque[tuple[str, str]] = deque(maxlen=32)  # (severity: info/notice/warning, text)
+        # Every offboard-loss failsafe: (simulated time it fired, time of the
+        # last command before it) [s], for the flight's record.
+        self.failsafes: list[tuple[float, float]] = []
 
     # ------------------------------------------------------------ each step
 
@@ -143,6 +146,7 @@ class Autopilot:
             self.failsafe = True
             self._enter(HOVER_HOLD)
             self.counters["failsafe_entries"] += 1
+            self.failsafes.append((t, self.command_t))
             self._text("warning", f"failsafe: no commands for {self.failsafe_timeout_s:g} s, hover-hold")
         if not self.armed:
             u = np.zeros(NU)

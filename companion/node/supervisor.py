@@ -216,18 +216,23 @@ class Supervisor:
             self.state = FLYING if self.role is not None else WAITING
             self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
 
-    def mode_request(self, now: float, mode: str | None, armed: bool, heard: Collection[int]) -> str | None:
+    def mode_request(
+        self, now: float, mode: str | None, armed: bool, heard: Collection[int], streaming: bool = True
+    ) -> str | None:
         """The mode to ask the vehicle for now (wall time ``now``; retried
         every ``MODE_RETRY_S`` until the vehicle reports it), or None.
         ``mode`` is what the vehicle's mode means (None: a mode of no
         meaning here, or not known). No takeover (OFFBOARD) unless told to,
-        nor before every leader's state has come in once; unarmed, only if
+        nor before every leader's state has come in once, nor before the
+        set-points stream (``streaming``: the last state was answered; PX4
+        refuses offboard without them, and a companion that has just taken
+        a role, e.g. restarted, has sent none yet); unarmed, only if
         told to arm (else it waits for someone to arm it). A hold is asked
         for only while the vehicle flies this companion's set-points."""
         if self.role is None:
             return None
         if self.want_mode == OFFBOARD:
-            if not self.may_take_control or not all(s in heard for s in self.role.leaders):
+            if not self.may_take_control or not all(s in heard for s in self.role.leaders) or not streaming:
                 return None
             if mode == OFFBOARD and armed:
                 return None

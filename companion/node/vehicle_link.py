@@ -412,6 +412,10 @@ class VehicleLink:
         self._set_point(stamp_ms, mav.MAVLink_set_attitude_target_message, values)
         self.counters["attitude_targets"] += 1
 
+    def streaming(self) -> bool:
+        """Whether set-points stream: the last one sent answered the latest state."""
+        return self._last_command is not None and self._last_command[0] == self.last_ms
+
     def repeat_command(self) -> bool:
         """The last set-point again, encoded anew (a resent signed frame
         would be a replay), if it answered the current state."""

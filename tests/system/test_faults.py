@@ -191,6 +191,127 @@ def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
     assert summary["min_distance"]["distance_m"] > 2.0
 
 
+def slot_errors(rec: np.ndarray, i: int) -> np.ndarray:
+    """Truth: helicopter i+1's distance [m] from its slot 4 m straight behind
+    helicopter i (the chain's l-alpha, alpha 180 deg, in the leader's heading
+    frame), at every logged step."""
+    lead, me = rec[:, 1 + 16 * (i - 1) : 17 + 16 * (i - 1)], rec[:, 1 + 16 * i : 17 + 16 * i]
+    yaw = lead[:, 8]
+    slot = lead[:, 0:3] - 4.0 * np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
+    return np.linalg.norm(me[:, 0:3] - slot, axis=1)
+
+
+def closest_pair_m(rec: np.ndarray, n: int) -> float:
+    """Truth: the closest two helicopters came at any logged step [m]."""
+    pos = [rec[:, 1 + 16 * i : 4 + 16 * i] for i in range(n)]
+    return min(float(np.min(np.linalg.norm(pos[a] - pos[b], axis=1))) for a in range(n) for b in range(a + 1, n))
+
+
+def restart(tmp_path: Path, out: Path, name: str) -> subprocess.Popen:
+    """Start a flight's process again with the command line flight.json gives, as a user would by hand."""
+    argv = json.loads((out / "flight.json").read_text())["command_lines"][name]
+    log = open(tmp_path / f"{name}-restart.log", "w")  # noqa: SIM115 - lives as long as the process
+    return subprocess.Popen(argv, cwd=tmp_path, stdout=log, stderr=subprocess.STDOUT)
+
+
+@pytest.mark.slow
+def test_lockstep_companions_killed_and_restarted_before_and_after_the_failsafe_rejoin(tmp_path):
+    """Lockstep (what fly flies by default), the real processes. Companion 2
+    (the middle of a chain of three) is killed at t = 5 s and restarted at
+    once, while the simulator still waits for it; companion 3 (the tail) is
+    killed at t = 19 s and restarted only once its vehicle's failsafe has
+    taken over. Each time the simulator waits for the silent companion once
+    (2.5 s of wall time), then steps without it without waiting again; the
+    vehicle's offboard-loss failsafe comes 1 s (PX4's COM_OF_LOSS_T) after its
+    last command, in simulated time; the restarted companion takes its role
+    back and its vehicle with it (set-points streaming first: no refused
+    offboard), lockstep with it resumes, and both rejoin their slots
+    (docs/reliability.md: within 0.3 m by the end), no two helicopters ever
+    closer than the formation's 2 m. Every check is on the flight's own logs;
+    wall time only bounds the waits."""
+    out = tmp_path / "run"
+    duration = 40.0
+    fly = start_fly(out, chain_scenario(tmp_path, duration))
+    again = []
+    try:
+        wait_sim(out, 5.0, fly)
+        os.kill(pid_of(out, "companion2"), signal.SIGKILL)
+        t_restart_2 = sim_time(out)
+        again.append(restart(tmp_path, out, "companion2"))
+        wait_sim(out, 19.0, fly)
+        os.kill(pid_of(out, "companion3"), signal.SIGKILL)
+        t_kill_3 = sim_time(out)
+        wait_sim(out, t_kill_3 + 3.0, fly)  # well past its failsafe (1 s after its last command)
+        again.append(restart(tmp_path, out, "companion3"))
+        assert fly.wait(timeout=600) == 0, gcs_log(out)
+        for p in again:
+            assert p.wait(timeout=60) == 0
+    finally:
+        for p in processes_of(out):
+            os.kill(p, signal.SIGKILL)
+    sitl = json.loads((out / "sitl.json").read_text())
+    # The flight flew its whole duration, and ended.
+    _, rec = read_state_log(out / "states.bin")
+    assert rec[-1, 0] == pytest.approx(duration - 0.01, abs=0.011)
+    assert sitl["sim_time_s"] == pytest.approx(duration, abs=0.011)
+    # Companion 3's vehicle, restarted after it: one failsafe, COM_OF_LOSS_T
+    # (1 s) of simulated time after its last command (to the step), and
+    # lockstep without it from its silence until it commanded again.
+    (fs,) = sitl["failsafes"]["3"]
+    assert fs["t_s"] - fs["last_command_t_s"] == pytest.approx(1.0, abs=0.011), fs
+    assert t_kill_3 - 0.011 <= fs["last_command_t_s"] <= t_kill_3 + 1.5, (fs, t_kill_3)
+    (drop,) = sitl["lockstep_drops"]["3"]
+    assert drop["t_s"] <= fs["t_s"] < drop["back_t_s"], drop
+    # Companion 2, restarted before it: its vehicle flew its last command held
+    # while the new process loaded (the simulator holds for a companion that
+    # comes back) and was taken back, before COM_OF_LOSS_T or by the failsafe.
+    (drop,) = sitl["lockstep_drops"]["2"]
+    assert t_restart_2 - 0.011 <= drop["t_s"] < drop["back_t_s"], (drop, t_restart_2)
+    for fs in sitl["failsafes"]["2"]:
+        assert fs["t_s"] - fs["last_command_t_s"] == pytest.approx(1.0, abs=0.011), fs
+    if not sitl["failsafes"]["2"]:
+        assert drop["back_t_s"] - drop["t_s"] < 1.0
+    assert not sitl["failsafes"]["1"] and not sitl["lockstep_drops"]["1"]
+    rows = texts(out)
+    said = [text for _, _, text in rows]
+    assert not [t for t in said if "offboard refused" in t], said
+    assert not [t for t in said if "re-init" in t], said
+    # Back in their slots by the end, from the truth; never closer than 2 m.
+    for i in (1, 2):
+        assert slot_errors(rec, i)[-1] < 0.3, (i, slot_errors(rec, i)[-100:].max())
+    assert closest_pair_m(rec, 3) > 2.0
+    log = gcs_log(out)
+    assert "companion 2 has no role (restarted?)" in log and "companion 3 has no role (restarted?)" in log
+    assert "simulated time has not advanced" not in log
+
+
+@pytest.mark.slow
+def test_a_stopped_simulator_is_named_and_the_flight_ends_with_its_own_exit_code(tmp_path):
+    """SIGSTOP of the simulator: simulated time stops. The ground station says
+    within seconds that the simulator is stopped, ends the flight with exit 4
+    (EXIT_STALLED), stops every process and keeps the logs and the summary."""
+    out = tmp_path / "run"
+    fly = start_fly(out, ROOT / "configs" / "two_helicopters.yaml", "--duration", "30")
+    try:
+        wait_sim(out, 3.0, fly)
+        sitl = pid_of(out, "sitl")
+        os.kill(sitl, signal.SIGSTOP)
+        assert fly.wait(timeout=240) == 4, gcs_log(out)
+    finally:
+        for p in processes_of(out):
+            os.kill(p, signal.SIGKILL)
+    log = gcs_log(out)
+    assert f"the simulator (pid {sitl}) is stopped" in log, log
+    assert "STALLED" in log and "Traceback" not in log
+    summary = json.loads((out / "summary.json").read_text())
+    assert 3.0 <= summary["stalled"]["t_s"] < 30.0
+    assert "the simulator" in summary["stalled"]["why"]
+    assert any("simulated time has not advanced" in e["what"] for e in summary["events"])
+    assert json.loads((out / "sitl.json").read_text())["sim_time_s"] < 30.0  # it wrote its summary on SIGTERM
+    tlog_parses_to_the_end(out / "flight.tlog")
+    assert not processes_of(out)
+
+
 @pytest.mark.slow
 def test_the_formation_flies_on_when_the_ground_station_is_killed(tmp_path):
     out = tmp_path / "run"
