@@ -216,6 +216,7 @@ class FirmwareAutopilot(Autopilot):
                         self.leveling = True
                         self.level.start(float(self._x[8]))
                         self.counters["guided_timeouts"] += 1
+                        self.failsafes.append((t, self.command_t))  # GUIDED's own offboard loss
                         self._text("warning", f"no target for {self.failsafe_timeout_s:g} s: level, hold altitude")
                     u = self.level.command(self._x, dt)
                 else:

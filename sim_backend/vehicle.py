@@ -206,6 +206,7 @@ class SimVehicle:
         self.counters: Counter[str] = Counter()
         self.command_stamp_us = -1
         self.companion_heard = -math.inf  # wall time of the last frame from this vehicle's companion
+        self._x_list: list[float] | None = None  # the state of the last telemetry, as sent
         self.companion_booting = False  # its last HEARTBEAT said MAV_STATE_BOOT: still loading its kernels
         # Its last HEARTBEAT said it has no role (BOOT or STANDBY: a companion
         # just restarted) and no command came since: it commands nothing, and
@@ -320,11 +321,27 @@ class SimVehicle:
             # lockstep waits for it as long as it does.
             self.companion_heard = time.monotonic()
         if addr not in self._out_addrs:
-            if addr not in self.peers and len(self.peers) >= MAX_PEERS:
+            new = addr not in self.peers
+            if new and len(self.peers) >= MAX_PEERS:
                 oldest = min(self.peers, key=self.peers.__getitem__)
                 del self.peers[oldest]
             self.peers[addr] = t
+            if new and ours and t > 0.0:
+                self._greet(addr)
         return ours
+
+    def _greet(self, addr: tuple[str, int]) -> None:
+        """A companion that appears mid-flight (restarted) gets at once what
+        its first state needs -- the clock and origin a real fleet's states
+        are read against -- and this step's state: in lockstep its
+        followers may wait for that state, and the 1 Hz streams of a
+        simulated clock that waits send nothing meanwhile."""
+        r = self.reading
+        if self._x_list is None or (r is not None and not r.online):
+            return  # no state sent yet: the telemetry brings it
+        frames = [self._frame(n) for n in ("SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "HOME_POSITION")] if r else []
+        self._send(b"".join([*frames, self._frame("ATTITUDE"), self._frame("LOCAL_POSITION_NED")]), (addr,))
+        self.counters["companions_greeted"] += 1
 
     def _guarded(self, kind: str, handler, *args) -> None:
         """``handler(*args)`` for a message of ``kind``; what it raises is counted, never raised."""

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.core.design import ControllerConfig, make_controller
-from companion.core.formation import L_ALPHA, L_L, TRACK, error_into, formation_output
+from companion.core.formation import ANGLE_MASK, L_ALPHA, L_L, TRACK, error_into, formation_output
 from companion.core.params import HeliParams
 from companion.core.path import VirtualLeader
 from companion.core.plan import Plan, plan_forecast_into
@@ -28,6 +28,7 @@ from companion.core.prediction import constant_velocity_forecast, forecast_into
 from companion.core.state import NX
 from companion.core.target import FormationTarget
 from companion.mav.protocol import Role
+from companion.node.status import formation_error_m
 
 # A transition takes the formation through geometry no formation file
 # checked: for its duration the OCP's collision potential (W_c of Eq. (19),
@@ -36,6 +37,12 @@ from companion.mav.protocol import Role
 # transition ends, so a flight without changes flies the same numbers.
 TRANSITION_COLLISION_WEIGHT = 50.0
 TRANSITION_COLLISION_RADIUS_M = 3.0
+# A follower rejoining after a hold moves from where it is to where it is due
+# at this speed (m of formation error per s), in no more than REJOIN_MAX_S;
+# less than REJOIN_MIN_S of way (a short hold) is no transition at all.
+REJOIN_SPEED_MPS = 1.0
+REJOIN_MAX_S = 10.0
+REJOIN_MIN_S = 0.5
 
 
 @dataclass
@@ -292,6 +299,46 @@ class ControlStep:
         if self.controller is not None:
             self.controller.reset()
         self.last_update_t = None
+
+    def rejoin(self, t: float, x: np.ndarray, leaders: dict[int, LeaderData]) -> float:
+        """After a hold: forget the solution and move the desired values from
+        the geometry flown now to where they are due, at REJOIN_SPEED_MPS
+        (at most REJOIN_MAX_S), with the collision potential on meanwhile as
+        in any transition. Returns the transition's duration (0: none).
+
+        A hold (a leader lost, a failed solve) leaves the vehicle in its own
+        position hold while the formation flies on, and a leader that comes
+        back (restarted) may itself be metres off its slot: restarted at the
+        full error -- for an l-l follower towards a triangle that may not
+        exist with its leaders as they are -- the residual grew past the
+        re-init limit again and again (1.2e5, 1.4e7 after a leader's
+        restart in the paper's six), and the follower came within 2.19 m
+        of its neighbour."""
+        self.reset()
+        role, ctrl = self.role, self.controller
+        if role is None or ctrl is None or role.scheme == TRACK:
+            return 0.0
+        start = self.measure(role, x, leaders)
+        if start is None:
+            return 0.0
+        target = ctrl.target
+        due = target.at(t)
+        gap = start - due
+        angles = np.array(ANGLE_MASK[role.scheme])
+        gap[angles] = (gap[angles] + math.pi) % (2.0 * math.pi) - math.pi
+        duration = min(REJOIN_MAX_S, formation_error_m(role, gap) / REJOIN_SPEED_MPS)
+        if duration < REJOIN_MIN_S:
+            return 0.0
+        remaining = max(target.t_start + target.duration - t, 0.0)
+        duration = max(duration, remaining)  # a transition under way ends no earlier
+        new = FormationTarget(role.scheme, target.desired, start=start, t_start=t, duration=duration)
+        if self.config.collision_weight <= 0 and (self.avoid_until is None or self.avoid_until < t + duration):
+            self.avoid_until = t + duration
+            problem = make_controller(self.params, self._config(), role.scheme, target.desired, self._sep).ocp
+            ctrl.set_problem(problem, new)
+        else:
+            ctrl.set_target(new)
+        return duration
 
     def desired(self, t: float) -> np.ndarray:
         return self.controller.target.at(t) if self.controller is not None else np.full(4, math.nan)

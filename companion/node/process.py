@@ -280,7 +280,7 @@ class Companion:
             if not sup.may_solve(v.t):
                 self._send(step.u_trim, stamp_ms, planned=False)
                 return
-            step.reset()
+            step.rejoin(v.t, v.x, self.net.peers)
             sup.rejoin()
         result = self._update(inputs)
         if result.error is not None:
