@@ -191,20 +191,39 @@ def test_a_killed_companion_falls_back_and_rejoins_when_restarted(tmp_path):
     assert summary["min_distance"]["distance_m"] > 2.0
 
 
-def slot_errors(rec: np.ndarray, i: int) -> np.ndarray:
-    """Truth: helicopter i+1's distance [m] from its slot 4 m straight behind
-    helicopter i (the chain's l-alpha, alpha 180 deg, in the leader's heading
-    frame), at every logged step."""
-    lead, me = rec[:, 1 + 16 * (i - 1) : 17 + 16 * (i - 1)], rec[:, 1 + 16 * i : 17 + 16 * i]
-    yaw = lead[:, 8]
-    slot = lead[:, 0:3] - 4.0 * np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=1)
-    return np.linalg.norm(me[:, 0:3] - slot, axis=1)
+def truth_errors(rec: np.ndarray, scenario_path: Path) -> dict[int, np.ndarray]:
+    """Truth: every follower's formation error [m] at every logged step --
+    its formation outputs (Eq. (9)-(11), ``formation_output``) from the
+    simulator's states of it and its leaders, against its role's desired
+    values, as one distance (``formation_error_m``)."""
+    from companion.config.scenario import load_scenario
+    from companion.core.formation import TRACK, error_into, formation_output
+    from companion.node.status import formation_error_m
+    from groundstation.formation import formation_of
+
+    sc = load_scenario(scenario_path)
+    index = {s: i for i, s in enumerate(sc.sysids)}
+    out = {}
+    for s, role in formation_of(sc).roles.items():
+        if role.scheme == TRACK:
+            continue
+        errs = np.empty(len(rec))
+        e = np.empty(4)
+        for k, row in enumerate(rec):
+            states = row[1:].reshape(-1, 16)[:, :12]
+            leaders = np.array([states[index[q]] for q in role.leaders])
+            y, _ = formation_output(role.scheme, states[index[s]], leaders, sc.params, sc.controller.yaw_relative)
+            error_into(role.scheme, y, np.array(role.desired), e)
+            errs[k] = formation_error_m(role, e)
+        out[s] = errs
+    return out
 
 
-def closest_pair_m(rec: np.ndarray, n: int) -> float:
+def closest_pair_m(rec: np.ndarray) -> float:
     """Truth: the closest two helicopters came at any logged step [m]."""
-    pos = [rec[:, 1 + 16 * i : 4 + 16 * i] for i in range(n)]
-    return min(float(np.min(np.linalg.norm(pos[a] - pos[b], axis=1))) for a in range(n) for b in range(a + 1, n))
+    pos = rec[:, 1:].reshape(len(rec), -1, 16)[:, :, :3]
+    n = pos.shape[1]
+    return min(float(np.min(np.linalg.norm(pos[:, a] - pos[:, b], axis=1))) for a in range(n) for b in range(a + 1, n))
 
 
 def restart(tmp_path: Path, out: Path, name: str) -> subprocess.Popen:
@@ -216,34 +235,36 @@ def restart(tmp_path: Path, out: Path, name: str) -> subprocess.Popen:
 
 @pytest.mark.slow
 def test_lockstep_companions_killed_and_restarted_before_and_after_the_failsafe_rejoin(tmp_path):
-    """Lockstep (what fly flies by default), the real processes. Companion 2
-    (the middle of a chain of three) is killed at t = 5 s and restarted at
-    once, while the simulator still waits for it; companion 3 (the tail) is
-    killed at t = 19 s and restarted only once its vehicle's failsafe has
-    taken over. Each time the simulator waits for the silent companion once
-    (2.5 s of wall time), then steps without it without waiting again; the
-    vehicle's offboard-loss failsafe comes 1 s (PX4's COM_OF_LOSS_T) after its
-    last command, in simulated time; the restarted companion takes its role
-    back and its vehicle with it (set-points streaming first: no refused
-    offboard), lockstep with it resumes, and both rejoin their slots
-    (docs/reliability.md: within 0.3 m by the end), no two helicopters ever
-    closer than the formation's 2 m. Every check is on the flight's own logs;
-    wall time only bounds the waits."""
+    """Lockstep (what fly flies by default), the paper's six, the real
+    processes. Companion 3 (leader of 5, with 2, and of 6) is killed at
+    t = 5 s and restarted at once, before its vehicle's failsafe; companion 4
+    (a follower of 2) is killed at t = 14 s and restarted only once its
+    vehicle's failsafe has taken over. The simulator waits for a silent
+    companion once (2.5 s of wall time), then steps without it without
+    waiting again; the failsafe comes 1 s (PX4's COM_OF_LOSS_T) after the
+    last command, in simulated time; a restarted companion is held for
+    while it loads, takes its role and its vehicle back (set-points
+    streaming first: no refused offboard), lockstep with it resumes, and
+    everyone is back in the slots (docs/reliability.md: within 0.3 m by the
+    end), no re-init, no two helicopters ever closer than the formation's
+    2 m. Every check is on the flight's own logs; wall time only bounds the
+    waits."""
     out = tmp_path / "run"
-    duration = 40.0
-    fly = start_fly(out, chain_scenario(tmp_path, duration))
+    duration = 38.0
+    scenario = ROOT / "configs" / "paper_triangle6.yaml"
+    fly = start_fly(out, scenario, "--duration", str(duration))
     again = []
     try:
         wait_sim(out, 5.0, fly)
-        os.kill(pid_of(out, "companion2"), signal.SIGKILL)
-        t_restart_2 = sim_time(out)
-        again.append(restart(tmp_path, out, "companion2"))
-        wait_sim(out, 19.0, fly)
         os.kill(pid_of(out, "companion3"), signal.SIGKILL)
-        t_kill_3 = sim_time(out)
-        wait_sim(out, t_kill_3 + 3.0, fly)  # well past its failsafe (1 s after its last command)
+        t_restart_3 = sim_time(out)
         again.append(restart(tmp_path, out, "companion3"))
-        assert fly.wait(timeout=600) == 0, gcs_log(out)
+        wait_sim(out, 14.0, fly)
+        os.kill(pid_of(out, "companion4"), signal.SIGKILL)
+        t_kill_4 = sim_time(out)
+        wait_sim(out, t_kill_4 + 3.0, fly)  # well past its failsafe (1 s after its last command)
+        again.append(restart(tmp_path, out, "companion4"))
+        assert fly.wait(timeout=900) == 0, gcs_log(out)
         for p in again:
             assert p.wait(timeout=60) == 0
     finally:
@@ -254,34 +275,34 @@ def test_lockstep_companions_killed_and_restarted_before_and_after_the_failsafe_
     _, rec = read_state_log(out / "states.bin")
     assert rec[-1, 0] == pytest.approx(duration - 0.01, abs=0.011)
     assert sitl["sim_time_s"] == pytest.approx(duration, abs=0.011)
-    # Companion 3's vehicle, restarted after it: one failsafe, COM_OF_LOSS_T
+    # Companion 4's vehicle, restarted after it: one failsafe, COM_OF_LOSS_T
     # (1 s) of simulated time after its last command (to the step), and
     # lockstep without it from its silence until it commanded again.
-    (fs,) = sitl["failsafes"]["3"]
+    (fs,) = sitl["failsafes"]["4"]
     assert fs["t_s"] - fs["last_command_t_s"] == pytest.approx(1.0, abs=0.011), fs
-    assert t_kill_3 - 0.011 <= fs["last_command_t_s"] <= t_kill_3 + 1.5, (fs, t_kill_3)
-    (drop,) = sitl["lockstep_drops"]["3"]
+    assert t_kill_4 - 0.011 <= fs["last_command_t_s"] <= t_kill_4 + 1.5, (fs, t_kill_4)
+    (drop,) = sitl["lockstep_drops"]["4"]
     assert drop["t_s"] <= fs["t_s"] < drop["back_t_s"], drop
-    # Companion 2, restarted before it: its vehicle flew its last command held
+    # Companion 3, restarted before it: its vehicle flew its last command held
     # while the new process loaded (the simulator holds for a companion that
     # comes back) and was taken back, before COM_OF_LOSS_T or by the failsafe.
-    (drop,) = sitl["lockstep_drops"]["2"]
-    assert t_restart_2 - 0.011 <= drop["t_s"] < drop["back_t_s"], (drop, t_restart_2)
-    for fs in sitl["failsafes"]["2"]:
+    (drop,) = sitl["lockstep_drops"]["3"]
+    assert t_restart_3 - 0.011 <= drop["t_s"] < drop["back_t_s"], (drop, t_restart_3)
+    for fs in sitl["failsafes"]["3"]:
         assert fs["t_s"] - fs["last_command_t_s"] == pytest.approx(1.0, abs=0.011), fs
-    if not sitl["failsafes"]["2"]:
+    if not sitl["failsafes"]["3"]:
         assert drop["back_t_s"] - drop["t_s"] < 1.0
-    assert not sitl["failsafes"]["1"] and not sitl["lockstep_drops"]["1"]
-    rows = texts(out)
-    said = [text for _, _, text in rows]
+    for s in ("1", "2", "5", "6"):
+        assert not sitl["failsafes"][s] and not sitl["lockstep_drops"][s], s
+    said = [text for _, _, text in texts(out)]
     assert not [t for t in said if "offboard refused" in t], said
     assert not [t for t in said if "re-init" in t], said
     # Back in their slots by the end, from the truth; never closer than 2 m.
-    for i in (1, 2):
-        assert slot_errors(rec, i)[-1] < 0.3, (i, slot_errors(rec, i)[-100:].max())
-    assert closest_pair_m(rec, 3) > 2.0
+    for s, e in truth_errors(rec, scenario).items():
+        assert e[-1] < 0.3, (s, e[-1])
+    assert closest_pair_m(rec) > 2.0
     log = gcs_log(out)
-    assert "companion 2 has no role (restarted?)" in log and "companion 3 has no role (restarted?)" in log
+    assert "companion 3 has no role (restarted?)" in log and "companion 4 has no role (restarted?)" in log
     assert "simulated time has not advanced" not in log
 
 
