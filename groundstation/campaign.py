@@ -62,7 +62,7 @@ class CampaignError(ValueError):
     """A campaign that cannot start; the message says why."""
 
 
-FAULT_KINDS = ("exited", "silent", "simulator", "fault")
+FAULT_KINDS = ("exited", "silent", "simulator", "stalled", "fault")
 WARNING_KINDS = ("hold", "failsafe", "re-init", "link lost", "refused", "controller error", "warning")
 
 
