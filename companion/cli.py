@@ -254,15 +254,23 @@ def _load_kernels(companion) -> float:
     the seconds it took."""
     import time
 
+    from companion.core.jit import warm_up_apart
     from companion.core.warmup import warm_up
     from companion.node.control_step import exercise
     from companion.node.readiness import Loading
 
     t0 = time.perf_counter()
     sc = companion.o.scenario
-    with Loading(companion.net, companion.vehicle):
+
+    def warm() -> None:
         warm_up(sc.params, sc.controller, companion.period)
         exercise(sc.params, sc.controller, companion.period, companion.step.path)
+
+    with Loading(companion.net, companion.vehicle):
+        # Compiled in a child, loaded here: this process flies the cache's
+        # code, on a cold cache as on a warm one (jit.warm_up_apart).
+        warm_up_apart(warm)
+    companion.compiles.mark()  # what compiles from here on, compiles in flight
     return time.perf_counter() - t0
 
 

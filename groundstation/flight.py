@@ -312,7 +312,7 @@ def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None
     line says so); on a warm one it only loads them (about a second).
     The children then find the cache filled instead of compiling the same
     kernels side by side. Returns the seconds it took."""
-    from companion.core.jit import cache_is_warm
+    from companion.core.jit import cache_is_warm, warm_up_apart
     from companion.core.warmup import warm_up
     from sim_backend.world import warm_up_world
 
@@ -320,8 +320,14 @@ def prepare_kernels(scenario: Scenario, say: Callable[[str], None] | None = None
         say(f"compiling controller kernels (first run only, about {COMPILE_ESTIMATE_S} s)")
     t0 = time.perf_counter()
     period = 1.0 / scenario.control_rate_hz
-    warm_up(scenario.params, scenario.controller, period)
-    warm_up_world(scenario)
+
+    def warm() -> None:
+        warm_up(scenario.params, scenario.controller, period)
+        warm_up_world(scenario)
+
+    # Compiled in a child, loaded here: the children forked from here fly
+    # the cache's code, on a cold cache as on a warm one (jit.warm_up_apart).
+    warm_up_apart(warm)
     return time.perf_counter() - t0
 
 
@@ -777,8 +783,23 @@ def _fly(
     # The copy for a user's ground station: where, and how many datagrams.
     summary["gcs_out"] = {"address": flight_info["gcs_out"], "datagrams": link.forwarded}
     summary["events"] = events  # companions that died, went silent, came back; the simulator's end
+    summary["numba"] = compiles_after_warmup(out_dir, scenario.sysids)
     (out_dir / "summary.json").write_text(strict_json(summary))
     return summary
+
+
+def compiles_after_warmup(out_dir: Path, sysids: tuple[int, ...]) -> dict:
+    """The numba compilations each process counted after its warm-up (the
+    ``numba`` of sitl.json and companionN.json; 0 where every kernel was
+    loaded before the flight), by process, and their sum. A process that
+    left no summary (killed) is not among them."""
+    processes = {}
+    for name in ("sitl", *(f"companion{s}" for s in sysids)):
+        try:
+            processes[name] = int(json.loads((out_dir / f"{name}.json").read_text())["numba"]["compiles_after_warmup"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+    return {"processes": processes, "compiles_after_warmup": sum(processes.values())}
 
 
 def _answers(results: dict[int, tuple[int, int]]) -> dict[str, str]:

@@ -181,6 +181,16 @@ def _main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     try:
+        from companion.core.jit import warm_up_apart
+        from sim_backend.world import warm_up_world
+
+        # The world's kernels before the clock starts (a forked child of the
+        # ground station has them already: fifty throwaway steps), so that
+        # the flight compiles nothing (the summary's numba counts from here);
+        # compiled in a child and loaded here, so that it flies the cache's
+        # code on a cold cache as on a warm one (jit.warm_up_apart).
+        warm_up_apart(lambda: warm_up_world(scenario))
+        sim.compiles.mark()
         summary = sim.run(args.duration)
     finally:
         sim.close()

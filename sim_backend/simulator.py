@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from companion.config.scenario import Scenario
 from companion.config.statelog import StateLog
+from companion.core.jit import CompileWatch
 from companion.core.perf import CpuPhases
 from companion.mav.link import Address, udp_socket
 from companion.mav.signing import Signing
@@ -100,6 +101,9 @@ class Simulator:
         seed = self.world.seed
         self.dt = 1.0 / scenario.control_rate_hz
         self.counters: Counter[str] = Counter()
+        # numba compilations from here on (or from the caller's mark, once it
+        # has warmed the world's kernels up: ``world.warm_up_world``).
+        self.compiles = CompileWatch()
         vopts = VehicleOptions(home=scenario.home, wall_epoch_us=int(time.time() * 1e6), signing=opts.signing)
         try:
             for i, spec in enumerate(scenario.vehicles):
@@ -347,6 +351,7 @@ class Simulator:
             "steps": self.step_index,
             "cpu_s": time.process_time(),
             "counters": dict(self.counters),
+            "numba": self.compiles.summary(),
             "vehicles": per_vehicle,
         } | ({"cpu_phases_s": self.perf.totals()} if self.perf.enabled else {})
 

@@ -40,9 +40,12 @@ def numba_cache():
     """Compile (cold cache) or load the controller's kernels once, in this
     process, before any test starts companions: on a fresh clone several
     companion processes would otherwise compile the same kernels at once on
-    two cores, for minutes, and flight tests would time out."""
+    two cores, for minutes, and flight tests would time out. Compiled in a
+    child and loaded here (``jit.warm_up_apart``): the tests' own updates
+    run the cache's code, as every flight's processes do."""
     from companion.config.scenario import load_scenario
+    from companion.core.jit import warm_up_apart
     from companion.core.warmup import warm_up
 
     sc = load_scenario()
-    warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz)
+    warm_up_apart(lambda: warm_up(sc.params, sc.controller, 1.0 / sc.control_rate_hz))

@@ -8,8 +8,11 @@ prove the fallback works on a board without numba).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
+import signal
+import sys
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -139,6 +142,117 @@ def cache_is_warm() -> bool:
         return True
     d = cache_dir()
     return d.is_dir() and any(d.rglob("*.nbi"))
+
+
+class _Compiles:
+    """What numba's ``numba:compile`` events told: one per signature
+    compiled (a load from the disk cache is none), nested ones (a callee
+    typed inside its caller's compile) included."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.names: list[str] = []
+
+    def started(self, data: dict | None) -> None:
+        self.count += 1
+        data = data or {}
+        name = getattr(getattr(data.get("dispatcher"), "py_func", None), "__qualname__", "?")
+        self.names.append(f"{name}({', '.join(str(a) for a in data.get('args', ()))})")
+
+
+def _listen() -> _Compiles:
+    from numba.core import event
+
+    compiles = _Compiles()
+
+    class Listener(event.Listener):
+        def on_start(self, ev) -> None:
+            compiles.started(ev.data)
+
+        def on_end(self, ev) -> None:
+            pass
+
+    event.register("numba:compile", Listener())
+    return compiles
+
+
+_LISTENER: _Compiles | None = None
+
+
+class CompileWatch:
+    """The numba compilations of this process from ``mark`` on.
+
+    A process flies on kernels its warm-up loaded (or compiled): one that
+    compiles later spends a second or more of its flight in the compiler,
+    and in a lockstep flight whoever waits for it waits. ``mark()`` after the
+    warm-up, ``summary()`` in the process's summary. numba's event API counts
+    each compile as it starts; a load from the cache is not one. The
+    listener is process-wide and installed once (a forked child inherits it
+    with its count: the mark is per process)."""
+
+    def __init__(self) -> None:
+        global _LISTENER
+        if HAVE_NUMBA and _LISTENER is None:
+            _LISTENER = _listen()
+        self._mark = self._now()
+
+    @staticmethod
+    def _now() -> int:
+        return _LISTENER.count if _LISTENER is not None else 0
+
+    def mark(self) -> None:
+        """From now on: the end of the warm-up."""
+        self._mark = self._now()
+
+    @property
+    def compiles(self) -> int:
+        """Compilations since the mark."""
+        return self._now() - self._mark
+
+    def summary(self) -> dict:
+        """``compiles_after_warmup`` and the first kernels compiled (name and argument types)."""
+        names = _LISTENER.names[self._mark : self._mark + 10] if _LISTENER is not None else []
+        return {"backend": backend(), "compiles_after_warmup": self.compiles, "compiled": names}
+
+
+def warm_up_apart(warm: Callable[[], object]) -> bool:
+    """``warm()`` (a program's warm-up: every kernel it calls, once) in a
+    forked child first, then here; True if the child ran it.
+
+    Machine code that numba has just compiled in a process and the same
+    kernels loaded from the cache give results that differ in the last bits
+    (measured: one controller update in three schemes, and a flight's
+    states from its twentieth step). A process that compiled its kernels
+    would fly a flight of its own; a process that loads them, the flight of
+    every other run. So the compile goes to a child that fills the cache
+    and exits, and this process loads what it wrote: on a cold cache and a
+    warm one alike it runs the cache's code. A kernel still compiled here
+    (no ``fork``; a child that failed) is counted (``CompileWatch``). A warm
+    cache costs the child's load of the kernels (a second or two of CPU,
+    nothing where this process has them already)."""
+    if not HAVE_NUMBA or not hasattr(os, "fork"):
+        warm()
+        return False
+    cache_dir()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid == 0:  # the child: the warm-up, and out, never back into the caller's code
+        code = 1
+        try:
+            warm()
+            code = 0
+        finally:
+            os._exit(code)
+    try:
+        _, status = os.waitpid(pid, 0)
+    except BaseException:  # interrupted (a signal's handler raised): no orphan compiling on
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+        raise
+    warm()
+    return os.waitstatus_to_exitcode(status) == 0
 
 
 def backend() -> str:

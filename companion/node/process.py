@@ -37,6 +37,7 @@ import numpy as np
 from companion.config.scenario import Scenario
 from companion.core.dynamics import hover_trim
 from companion.core.formation import TRACK
+from companion.core.jit import CompileWatch
 from companion.core.path import VirtualLeader
 from companion.core.perf import CpuPhases
 from companion.mav.autopilots import OFFBOARD, profile_named
@@ -168,6 +169,7 @@ class Companion:
         self.solved_ms = -1  # the vehicle time [ms] of the last step the controller ran for
         self.own_plan = None  # what the last solve planned (shared with the next state)
         self.warmup_s = math.nan  # set by the caller that loaded the kernels
+        self.compiles = CompileWatch()  # marked by the caller once the kernels are loaded
         self._sel = selectors.DefaultSelector()
         self.perf = CpuPhases()  # CPU by phase, when HELIFORM_CPU_PHASES=1
         self._vehicle_fd = vehicle_link.fileno()
@@ -592,6 +594,7 @@ class Companion:
             "t": self.vehicle.t,
             "cpu_s": time.process_time(),
             "warmup_s": self.warmup_s,
+            "numba": self.compiles.summary(),
             "state": STATE_NAMES[self.sup.state],
             "role": None
             if role is None

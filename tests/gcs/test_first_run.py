@@ -1,5 +1,5 @@
 """The first run on a fresh machine: ``heliform-gcs fly`` on an empty numba
-cache compiles the kernels once, in the ground station, says so in one
+cache compiles the kernels once, in a child of the ground station, says so in one
 line, then flies; a clean flight reports no fault, and every JSON file it
 leaves is strict JSON."""
 
