@@ -104,7 +104,13 @@ class Simulator:
         # numba compilations from here on (or from the caller's mark, once it
         # has warmed the world's kernels up: ``world.warm_up_world``).
         self.compiles = CompileWatch()
-        vopts = VehicleOptions(home=scenario.home, wall_epoch_us=int(time.time() * 1e6), signing=opts.signing)
+        # An ideal fleet's SYSTEM_TIME: Unix time at t = 0 is the group epoch
+        # in lockstep (simulated time, as a real fleet's boards report it),
+        # the wall clock's in real time. Nothing a lockstep flight computes
+        # then reads the wall clock.
+        lockstep = opts.clock == "lockstep"
+        epoch_us = round(scenario.fleet.epoch_unix_s * 1e6) if lockstep else int(time.time() * 1e6)
+        vopts = VehicleOptions(home=scenario.home, wall_epoch_us=epoch_us, signing=opts.signing)
         try:
             for i, spec in enumerate(scenario.vehicles):
                 sock = udp_socket((opts.bind_host, opts.base_port + spec.sysid))

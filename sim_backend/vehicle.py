@@ -197,6 +197,7 @@ class SimVehicle:
         # What the adapter last announced of the vehicle's sensors (a reboot,
         # a new origin), and the stamp of the state it sent last [µs].
         self._versions: tuple[int, int] | None = None  # None: nothing announced yet (the boot)
+        self._announced: set = set()  # the peers that have the announcement of these versions
         self.state_stamp_us = -1
         self._origin_frame: tuple[int, LocalFrame] | None = None
         self.counters: Counter[str] = Counter()
@@ -625,7 +626,6 @@ class SimVehicle:
         and the queued STATUSTEXTs."""
         clock = t if stream_clock is None else stream_clock
         r = self.reading
-        announce = b""
         if r is not None:
             if not r.online:
                 return  # rebooting: silent
@@ -635,20 +635,34 @@ class SimVehicle:
                 if self._versions is not None and versions[1] != self._versions[1]:
                     self.command_stamp_us = -1  # a new boot clock: stamps start again
                 self._versions = versions
-                # At once, before the state they change the meaning of.
-                announce = b"".join(self._frame(n) for n in ("SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "HOME_POSITION"))
+                self._announced.clear()  # at once to everyone, before the state they change the meaning of
             self._x_list = r.x.tolist()
         else:
             self._x_list = self.x.tolist()
         for addr in [a for a, heard in self.peers.items() if t - heard > PEER_TIMEOUT_S]:
             del self.peers[addr]
+            self._announced.discard(addr)
         built: dict[str, bytes] = {}
         peers = list(self.peers)
+        announced = self._announced
         for streams, dests in ((self.peer_streams, peers), (self.out_streams, [a.sockaddr for a in self.outs])):
             due = streams.take_due(clock)
-            if not dests or (not due and not announce):
+            if not dests:
                 continue
-            frames = [announce] if announce else []
+            # In a real fleet, the clock and the frame (SYSTEM_TIME,
+            # GPS_GLOBAL_ORIGIN, HOME_POSITION) go before the first state a
+            # peer gets, and again after a change; while a lockstep start
+            # gate holds t = 0 (``stream_clock`` given), with every state:
+            # a companion has them with whichever of its vehicle's datagrams
+            # comes first, so its first state never depends on which of the
+            # 1 Hz streams had come yet.
+            fresh = []
+            if r is not None:
+                gate = stream_clock is not None and ("ATTITUDE" in due or "LOCAL_POSITION_NED" in due)
+                fresh = dests if gate else [d for d in dests if d not in announced]
+            if not due and not fresh:
+                continue
+            frames = []
             for name in due:
                 data = built.get(name)
                 if data is None:
@@ -656,7 +670,20 @@ class SimVehicle:
                 frames.append(data)
             # One datagram per destination and step: MAVLink frames may share
             # a UDP datagram, and it halves the syscalls at 100 Hz.
-            self._send(b"".join(frames), dests)
+            body = b"".join(frames)
+            if fresh:
+                announce = built.get("announce")
+                if announce is None:
+                    announce = built["announce"] = b"".join(
+                        self._frame(n) for n in ("SYSTEM_TIME", "GPS_GLOBAL_ORIGIN", "HOME_POSITION")
+                    )
+                self._send(announce + body, fresh)
+                announced.update(fresh)
+                if len(fresh) == len(dests):
+                    continue
+                dests = [d for d in dests if d not in fresh]
+            if body:
+                self._send(body, dests)
         texts = self.autopilot.texts
         while texts:
             severity, text = texts.popleft()
