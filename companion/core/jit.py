@@ -180,21 +180,23 @@ _LISTENER: _Compiles | None = None
 
 
 class CompileWatch:
-    """The numba compilations of this process from ``mark`` on.
+    """The numba compilations of this process: in its warm-up (from the
+    watch's creation to ``mark``) and after it.
 
-    A process flies on kernels its warm-up loaded (or compiled): one that
-    compiles later spends a second or more of its flight in the compiler,
-    and in a lockstep flight whoever waits for it waits. ``mark()`` after the
-    warm-up, ``summary()`` in the process's summary. numba's event API counts
-    each compile as it starts; a load from the cache is not one. The
-    listener is process-wide and installed once (a forked child inherits it
-    with its count: the mark is per process)."""
+    A process flies on kernels its warm-up loaded: one that compiles later
+    spends a second or more of its flight in the compiler (in a lockstep
+    flight whoever waits for it waits), and one that compiled its kernels
+    itself flies freshly compiled code, not the cache's (``warm_up_apart``).
+    ``mark()`` after the warm-up, ``summary()`` in the process's summary.
+    numba's event API counts each compile as it starts; a load from the
+    cache is not one. The listener is process-wide and installed once (a
+    forked child inherits it with its count: the counts are per watch)."""
 
     def __init__(self) -> None:
         global _LISTENER
         if HAVE_NUMBA and _LISTENER is None:
             _LISTENER = _listen()
-        self._mark = self._now()
+        self._start = self._mark = self._now()
 
     @staticmethod
     def _now() -> int:
@@ -210,9 +212,15 @@ class CompileWatch:
         return self._now() - self._mark
 
     def summary(self) -> dict:
-        """``compiles_after_warmup`` and the first kernels compiled (name and argument types)."""
+        """``compiles_in_warmup``, ``compiles_after_warmup`` and the first
+        kernels compiled after it (name and argument types)."""
         names = _LISTENER.names[self._mark : self._mark + 10] if _LISTENER is not None else []
-        return {"backend": backend(), "compiles_after_warmup": self.compiles, "compiled": names}
+        return {
+            "backend": backend(),
+            "compiles_in_warmup": self._mark - self._start,
+            "compiles_after_warmup": self.compiles,
+            "compiled": names,
+        }
 
 
 def warm_up_apart(warm: Callable[[], object]) -> bool:
@@ -226,10 +234,11 @@ def warm_up_apart(warm: Callable[[], object]) -> bool:
     would fly a flight of its own; a process that loads them, the flight of
     every other run. So the compile goes to a child that fills the cache
     and exits, and this process loads what it wrote: on a cold cache and a
-    warm one alike it runs the cache's code. A kernel still compiled here
-    (no ``fork``; a child that failed) is counted (``CompileWatch``). A warm
-    cache costs the child's load of the kernels (a second or two of CPU,
-    nothing where this process has them already)."""
+    warm one alike it runs the cache's code. Where a kernel is still
+    compiled here (no ``fork``; a child that failed), a ``CompileWatch``
+    counts it in the warm-up. A warm cache costs the child's load of the
+    kernels (a second or two of CPU, nothing where this process has them
+    already)."""
     if not HAVE_NUMBA or not hasattr(os, "fork"):
         warm()
         return False
