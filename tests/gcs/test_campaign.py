@@ -208,6 +208,35 @@ def test_two_flights_side_by_side_then_resume_flies_nothing(tmp_path):
     )
 
 
+# What a row says of where and how fast its flight ran, not of what it flew.
+WHERE_AND_HOW_FAST = ("wall_s", "sim_to_wall", "base_port", "host", "flight_dir")
+
+
+def test_two_campaigns_of_the_same_seeds_give_the_same_rows(tmp_path):
+    """The same three seeds twice, two flights at a time (who flies beside
+    whom, and how fast, differs): in a real fleet (its own clocks, origins
+    and noise per vehicle), every row the same but for its wall times and
+    ports, and every flight's whole state log the same file."""
+    scenario = _scenario(tmp_path, fleet={"nav": "rtk"})
+    rows = []
+    for k in range(2):
+        out = tmp_path / f"campaign{k}"
+        cmd = [*GCS, "campaign", str(scenario), "--seeds", "1-3", "--jobs", "2", "--duration", "3"]
+        res = subprocess.run([*cmd, "--out", str(out), "--no-progress"], cwd=tmp_path, capture_output=True, text=True)
+        assert res.returncode == 0, res.stdout + res.stderr
+        rows.append({r["seed"]: r for r in _rows(out)})
+    assert sorted(rows[0]) == sorted(rows[1]) == [1, 2, 3]
+    for seed, row in rows[0].items():
+        assert row["status"] == "ok" and row["rms_m"] > 0, row
+        again = rows[1][seed]
+        assert {k: v for k, v in row.items() if k not in WHERE_AND_HOW_FAST} == {
+            k: v for k, v in again.items() if k not in WHERE_AND_HOW_FAST
+        }
+        states = [Path(r["flight_dir"], "states.bin").read_bytes() for r in (row, again)]
+        assert len(states[0]) > 300 * 33 * 8 and states[0] == states[1]  # 300 steps of t, 2 x (x[12], u[4])
+    assert rows[0][1]["rms_m"] != rows[0][2]["rms_m"]  # the seeds drew different flights
+
+
 def test_ctrl_c_stops_the_flight_in_order_and_writes_no_row(tmp_path):
     """SIGINT to a campaign while its flight flies: exit 130, every process
     of the flight ended (the simulator's and the companions' pids in its

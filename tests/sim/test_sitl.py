@@ -84,14 +84,16 @@ def test_same_seed_same_trajectory_bit_for_bit(tmp_path, params):
     input, then their feedback on the reported height), and with an EKF
     origin off home's altitude the two differ, so which one the first step
     meets would be the clients' race. A real fleet's noise is the same for a
-    seed with real companions (tests/node/test_companion.py, the rtk case)."""
+    seed with real companions (tests/node/test_companion.py, the rtk case).
+    The simulator ends at 2 s on its own, so the whole logs compare: the
+    clients answer every state up to its last."""
     scenario = load_scenario().with_changes(
         vehicles=(VehicleSpec(1, 0, 0, -10), VehicleSpec(2, 5, 0, -10)), duration_s=2.0, fleet=IDEAL
     )
     logs = []
     for k in range(2):
         path = tmp_path / f"run{k}.bin"
-        with running(scenario, start_gate=True, state_log=str(path)) as (sim, _st):
+        with running(scenario, 2.0, start_gate=True, state_log=str(path)) as (sim, st):
             clients = [MavClient(sim.options.base_port + s, target=s) for s in (1, 2)]
             for cl in clients:
                 cl.take_over(params.hover_input, params)
@@ -99,8 +101,11 @@ def test_same_seed_same_trajectory_bit_for_bit(tmp_path, params):
             import threading
 
             def drive(cl, gain):
+                # Up to the last state the simulator sends (t = 1.99 s).
                 cl.fly(
-                    lambda t, m, g=gain: params.hover_input + np.array([0, 0, g * (-10.0 - m.z) - m.vz, 0]), params, 2.0
+                    lambda t, m, g=gain: params.hover_input + np.array([0, 0, g * (-10.0 - m.z) - m.vz, 0]),
+                    params,
+                    1.99 - 1e-6,
                 )
 
             threads = [threading.Thread(target=drive, args=(cl, 2.0)) for cl in clients]
@@ -108,14 +113,17 @@ def test_same_seed_same_trajectory_bit_for_bit(tmp_path, params):
                 th.start()
             for th in threads:
                 th.join()
+            # The simulator's last step, once both answers are in: then it ends on its own.
+            end = time.monotonic() + 60
+            while st.summary is None and st.error is None and time.monotonic() < end:
+                time.sleep(0.01)
+            assert st.summary is not None and st.summary["sim_time_s"] == pytest.approx(2.0)
             for cl in clients:
                 cl.close()
         logs.append(path.read_bytes())
-    assert len(logs[0]) > 1000
     _header, rec = read_state_log(tmp_path / "run0.bin")
-    assert rec.shape[0] >= 190
-    n = min(len(logs[0]), len(logs[1]))
-    assert logs[0][:n] == logs[1][:n]
+    assert rec.shape[0] == 200 and rec[-1, 0] == pytest.approx(2.0)  # every step, t = 0.01 .. 2 s
+    assert logs[0] == logs[1]
 
 
 def test_failsafe_takes_over_and_gives_back(params):

@@ -38,15 +38,17 @@ def free_block(size: int = 300) -> int:
     raise RuntimeError("no free port block")
 
 
-def fly_quietly(scenario: Path, out: Path, **env: str) -> subprocess.CompletedProcess:
-    """``heliform-gcs fly SCENARIO --out OUT`` as a user runs it, without the
-    progress bar, plots or ground-station stream, on a free port block;
-    ``env``: variables for it, beside the environment's without the CPU
-    phase count (on only where a test asks for it)."""
+def fly_quietly(scenario: Path | None, out: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
+    """``heliform-gcs fly SCENARIO --out OUT ARGS`` as a user runs it (None:
+    the default scenario), without the progress bar, plots or
+    ground-station stream, on a free port block; ``env``: variables for it,
+    beside the environment's without the CPU phase count (on only where a
+    test asks for it)."""
     quiet = ("--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block()))
     env = {k: v for k, v in os.environ.items() if k != "HELIFORM_CPU_PHASES"} | env
+    where = [] if scenario is None else [str(scenario)]
     return subprocess.run(
-        [PY, "-m", "groundstation.cli", "fly", str(scenario), "--out", str(out), *quiet],
+        [PY, "-m", "groundstation.cli", "fly", *where, "--out", str(out), *quiet, *args],
         cwd=ROOT,
         capture_output=True,
         text=True,

@@ -29,8 +29,9 @@ def quiet_scenario(n: int = 1, **changes):
 
 
 @contextlib.contextmanager
-def running(scenario, **options):
-    """A simulator on a free block of ports, in a thread, closed on exit."""
+def running(scenario, duration_s: float | None = None, **options):
+    """A simulator on a free block of ports, in a thread, closed on exit;
+    ``duration_s``: it ends there on its own (None: when the block ends)."""
     last = None
     for _ in range(20):
         base = random.randrange(20000, 60000, 10)
@@ -41,5 +42,5 @@ def running(scenario, **options):
             last = exc
     else:
         raise last
-    with SimulatorThread(sim) as st:
+    with SimulatorThread(sim, duration_s) as st:
         yield sim, st
