@@ -9,6 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from companion.core.jit import HAVE_NUMBA
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -55,3 +59,37 @@ def test_the_folder_follows_the_core_sources(tmp_path):
     with (copy / "dynamics.py").open("a") as f:
         f.write("# changed\n")
     assert digest() != a
+
+
+WARM_UP_APART = """
+import sys
+from companion.core import jit
+from companion.core.dynamics import rotation
+
+watch = jit.CompileWatch()
+if sys.argv[1] == "apart":
+    jit.warm_up_apart(lambda: rotation(0.1, 0.2, 0.3))
+else:
+    rotation(0.1, 0.2, 0.3)
+watch.mark()
+rotation(0.3, 0.2, 0.1)  # the same signature: nothing to compile
+print(watch.summary()["compiles_in_warmup"], watch.compiles, jit.cache_is_warm())
+"""
+
+
+@pytest.mark.skipif(not HAVE_NUMBA, reason="numba's compiles")
+def test_a_warm_up_apart_compiles_in_a_child_and_loads_here(tmp_path):
+    """On an empty cache: a warm-up run here compiles here (numba's compile
+    events, counted); run apart, the child compiles and fills the cache, and
+    this process only loads (none counted), so it runs the cache's code."""
+
+    def run(how: str) -> list[str]:
+        env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / how)}
+        r = subprocess.run(
+            [sys.executable, "-c", WARM_UP_APART, how], env=env, cwd=ROOT, capture_output=True, text=True, check=True
+        )
+        return r.stdout.split()
+
+    here_in, here_after, here_warm = run("here")
+    assert int(here_in) > 0 and here_after == "0" and here_warm == "True"
+    assert run("apart") == ["0", "0", "True"]
