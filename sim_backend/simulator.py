@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 from companion.config.scenario import Scenario
 from companion.config.statelog import StateLog
+from companion.core.jit import CompileWatch
 from companion.core.perf import CpuPhases
 from companion.mav.link import Address, udp_socket
 from companion.mav.signing import Signing
@@ -105,7 +106,16 @@ class Simulator:
         seed = self.world.seed
         self.dt = 1.0 / scenario.control_rate_hz
         self.counters: Counter[str] = Counter()
-        vopts = VehicleOptions(home=scenario.home, wall_epoch_us=int(time.time() * 1e6), signing=opts.signing)
+        # numba compilations from here on (or from the caller's mark, once it
+        # has warmed the world's kernels up: ``world.warm_up_world``).
+        self.compiles = CompileWatch()
+        # An ideal fleet's SYSTEM_TIME: Unix time at t = 0 is the group epoch
+        # in lockstep (simulated time, as a real fleet's boards report it),
+        # the wall clock's in real time. Nothing a lockstep flight computes
+        # then reads the wall clock.
+        lockstep = opts.clock == "lockstep"
+        epoch_us = round(scenario.fleet.epoch_unix_s * 1e6) if lockstep else int(time.time() * 1e6)
+        vopts = VehicleOptions(home=scenario.home, wall_epoch_us=epoch_us, signing=opts.signing)
         try:
             for i, spec in enumerate(scenario.vehicles):
                 sock = udp_socket((opts.bind_host, opts.base_port + spec.sysid))
@@ -392,6 +402,7 @@ class Simulator:
             "steps": self.step_index,
             "cpu_s": time.process_time(),
             "counters": dict(self.counters),
+            "numba": self.compiles.summary(),
             "vehicles": per_vehicle,
             # In simulated seconds: each offboard-loss failsafe and the last
             # command before it; each stretch flown without a silent companion.
