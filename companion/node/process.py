@@ -534,7 +534,7 @@ class Companion:
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
         if v.x is not None and v.alive(now, self.o.vehicle_timeout_s):
-            mode = sup.mode_request(now, v.meaning(), v.armed, net.peers, v.streaming())
+            mode = sup.mode_request(now, v.meaning(), v.armed, net.peers, v.streaming(), v.paused_lately())
             if mode is not None:
                 if mode == OFFBOARD and not v.armed:
                     v.arm()  # only asked for when told to arm (Supervisor.may_arm)

@@ -82,6 +82,14 @@ class Supervisor:
     last_request: float = -math.inf
     may_arm: bool = False  # --arm: arm the vehicle for the takeover
     may_take_control: bool = False  # --take-control: ask for OFFBOARD
+    # Someone else (a pilot, a ground station) took the vehicle out of
+    # offboard, or disarmed it, while this companion's set-points streamed:
+    # it is not taken back until that someone hands it back (OFFBOARD again)
+    # or a new role comes. An offboard-loss failsafe happens only when the
+    # set-points stopped, and is taken back.
+    overridden: bool = False
+    last_mode: str | None = None
+    last_armed: bool = False
     counters: Counter = field(default_factory=Counter)
     texts: list[tuple[int, str]] = field(default_factory=list)
 
@@ -140,6 +148,7 @@ class Supervisor:
         self.counters["roles_taken"] += 1
         self.want_mode = OFFBOARD
         self.last_request = -math.inf
+        self.overridden = False
 
     def wanted_leaders(self) -> set[int]:
         """The peers whose states this companion needs (current and pending role)."""
@@ -208,6 +217,8 @@ class Supervisor:
 
     def vehicle_link(self, alive: bool) -> None:
         """Whether the vehicle's states are coming (``alive``)."""
+        if not alive:
+            self.last_mode = None  # what the vehicle did meanwhile is not known: no override judged on it
         if not alive and self.state != VEHICLE_LOST:
             self.state = VEHICLE_LOST
             self.counters["vehicle_lost"] += 1
@@ -217,7 +228,13 @@ class Supervisor:
             self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
 
     def mode_request(
-        self, now: float, mode: str | None, armed: bool, heard: Collection[int], streaming: bool = True
+        self,
+        now: float,
+        mode: str | None,
+        armed: bool,
+        heard: Collection[int],
+        streaming: bool = True,
+        paused: bool = True,
     ) -> str | None:
         """The mode to ask the vehicle for now (wall time ``now``; retried
         every ``MODE_RETRY_S`` until the vehicle reports it), or None.
@@ -228,10 +245,17 @@ class Supervisor:
         refuses offboard without them, and a companion that has just taken
         a role, e.g. restarted, has sent none yet); unarmed, only if
         told to arm (else it waits for someone to arm it). A hold is asked
-        for only while the vehicle flies this companion's set-points."""
+        for only while the vehicle flies this companion's set-points.
+        ``paused``: the set-points paused lately, long enough for the
+        vehicle's offboard-loss failsafe (``VehicleLink.paused_lately``): a
+        mode change then is taken as that failsafe's and taken back; one
+        while they streamed is someone else's, and is left alone."""
+        self._note_override(mode, armed, streaming and not paused)
         if self.role is None:
             return None
         if self.want_mode == OFFBOARD:
+            if self.overridden:
+                return None
             if not self.may_take_control or not all(s in heard for s in self.role.leaders) or not streaming:
                 return None
             if mode == OFFBOARD and armed:
@@ -244,6 +268,17 @@ class Supervisor:
             return None
         self.last_request = now
         return self.want_mode
+
+    def _note_override(self, mode: str | None, armed: bool, streaming: bool) -> None:
+        flew = self.last_mode == OFFBOARD and self.last_armed
+        if mode == OFFBOARD and armed:
+            self.overridden = False
+        elif flew and streaming and self.want_mode == OFFBOARD and self.role is not None and not self.overridden:
+            self.overridden = True
+            self.counters["overridden"] += 1
+            what = "disarmed" if not armed else "taken out of offboard"
+            self.texts.append((mav.MAV_SEVERITY_WARNING, f"vehicle {what} by another: not taking it back"))
+        self.last_mode, self.last_armed = mode, armed
 
     def take_texts(self) -> list[tuple[int, str]]:
         texts, self.texts = self.texts, []

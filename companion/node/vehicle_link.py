@@ -53,6 +53,16 @@ ATTITUDE_KINDS = ("ATTITUDE", "ATTITUDE_QUATERNION", "ODOMETRY")
 POSITION_KINDS = ("LOCAL_POSITION_NED", "ODOMETRY")
 
 
+# A pause of the set-points this long [ms of the vehicle's time] could end
+# in an offboard-loss failsafe: shorter than either firmware's timeout
+# (PX4's COM_OF_LOSS_T and ArduPilot's GUID_TIMEOUT default to 1 s and 3 s).
+SET_POINT_GAP_MS = 500
+# A mode change seen this long [ms] after such a pause may still be its
+# failsafe's: heartbeats come at 1 Hz of wall time, several simulated
+# seconds in a fast lockstep flight.
+PAUSE_WINDOW_MS = 10_000
+
+
 class VehicleLink:
     """The vehicle's last state ``x`` at its time ``t`` [s] (``t_us`` [µs]:
     the group clock's, or the vehicle's own in an ideal fleet), the board
@@ -92,6 +102,7 @@ class VehicleLink:
         self.armed = False
         self.repeated = False  # the current state came again (lockstep: a datagram may be lost)
         self._last_command = None  # (stamp_ms, message class, its values) of the last set-point
+        self.gap_end_ms: int | None = None  # the last set-point after a pause of SET_POINT_GAP_MS or more
         self.period = period_s
         self.config = frame
         self.group_frame = frame.frame == "group"
@@ -387,6 +398,11 @@ class VehicleLink:
 
     def _set_point(self, stamp_ms: int, cls: type, values: tuple) -> None:
         """Send the step's set-point, kept to be sent again (``repeat_command``)."""
+        prev = self._last_command
+        if prev is None or not 0 <= stamp_ms - prev[0] < SET_POINT_GAP_MS:
+            # The first set-point (of this link, or since a reboot), or one
+            # after a pause long enough for a failsafe: set-points (re)start here.
+            self.gap_end_ms = stamp_ms
         self._last_command = (stamp_ms, cls, values)
         self._send_bytes(self.codec.encode_values(cls, *values))
 
@@ -411,6 +427,15 @@ class VehicleLink:
         values = (stamp_ms, self.sysid, 1, 0, q, *body, thrust)
         self._set_point(stamp_ms, mav.MAVLink_set_attitude_target_message, values)
         self.counters["attitude_targets"] += 1
+
+    def paused_lately(self, window_ms: int = PAUSE_WINDOW_MS) -> bool:
+        """Whether the set-points paused long enough for the vehicle's
+        offboard-loss failsafe (or started only lately: a new link or a
+        reboot) within ``window_ms`` of its time: a mode change seen now may
+        be that failsafe's, reported by a heartbeat (1 Hz) since."""
+        if self._last_command is None or self.gap_end_ms is None:
+            return True
+        return self.last_ms - self.gap_end_ms < window_ms  # (negative: the board clock went back)
 
     def streaming(self) -> bool:
         """Whether set-points stream: the last one sent answered the latest state."""

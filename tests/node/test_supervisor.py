@@ -173,6 +173,36 @@ def test_mode_requests_are_retried_until_the_vehicle_confirms():
     assert sup.mode_request(now=200.0, mode=OFFBOARD, armed=False, heard=(1,)) == OFFBOARD  # disarmed under us
 
 
+def test_a_mode_change_by_someone_else_is_left_alone_a_failsafe_is_taken_back():
+    """A pilot or ground station that switches the vehicle out of offboard
+    (or disarms it) while this companion's set-points stream has the
+    vehicle: the companion says so once and asks for nothing until the
+    vehicle is handed back. After a pause of the set-points (the vehicle's
+    offboard-loss failsafe) it takes control back, as before."""
+    sup = follower()
+    sup.taken(BEHIND_1)
+    flying = {"armed": True, "heard": (1,), "streaming": True, "paused": False}
+    assert sup.mode_request(now=1.0, mode=OFFBOARD, **flying) is None
+    assert sup.mode_request(now=2.0, mode=HOVER_HOLD, **flying) is None  # someone else's LOITER
+    assert texts(sup) == ["vehicle taken out of offboard by another: not taking it back"]
+    assert sup.counters["overridden"] == 1
+    assert all(sup.mode_request(now=2.0 + k, mode=HOVER_HOLD, **flying) is None for k in range(1, 20))
+    assert texts(sup) == []  # said once
+    assert sup.mode_request(now=30.0, mode=OFFBOARD, **flying) is None  # handed back: flying again
+    assert sup.mode_request(now=31.0, mode=OFFBOARD, **{**flying, "armed": False}) is None  # disarmed by another
+    assert texts(sup) == ["vehicle disarmed by another: not taking it back"]
+    # A new role from the ground station is a new order: control is taken again.
+    sup.taken(Role(L_ALPHA, (1,), (5.0, math.pi, 0.0, 0.0)))
+    assert sup.mode_request(now=40.0, mode=HOVER_HOLD, **flying) == OFFBOARD
+    # The set-points paused (the companion was stopped, its link lost): the
+    # mode change is the vehicle's failsafe, and is taken back.
+    back = follower()
+    back.taken(BEHIND_1)
+    assert back.mode_request(now=1.0, mode=OFFBOARD, **flying) is None
+    assert back.mode_request(now=5.0, mode=HOVER_HOLD, **{**flying, "paused": True}) == OFFBOARD
+    assert back.counters["overridden"] == 0
+
+
 def test_without_being_told_it_neither_arms_nor_takes_control():
     """No --arm, no --take-control: no mode request and no arming, ever;
     with --take-control alone it switches an armed vehicle only."""

@@ -114,7 +114,7 @@ def test_mavproxy_reads_every_vehicle_and_its_mode_change_is_in_the_summary(tmp_
         typed = len(console.text)
         console.type("long DO_SET_MODE 1 4 3")
         console.wait_for(lambda t: "DO_SET_MODE: ACCEPTED" in t[typed:], "got its mode change accepted")
-        # The vehicle's next heartbeat (1 Hz) says LOITER, before its companion takes it back.
+        # The vehicle's next heartbeat (1 Hz) says LOITER, and its companion leaves it there.
         console.wait_for(lambda t: "Mode LOITER" in t[typed:], "saw vehicle 1 in LOITER")
     finally:
         summary = flight.stop()
@@ -129,9 +129,14 @@ def test_mavproxy_reads_every_vehicle_and_its_mode_change_is_in_the_summary(tmp_
     assert event["sysid"] == 1
     assert event["what"].startswith(f"outside 255:230 (127.0.0.1:{port}): COMMAND_LONG MAV_CMD_DO_SET_MODE(1, 4, 3)")
     assert event["what"].endswith("to vehicle 1: vehicle 1 accepted")
-    # It reached the vehicle: vehicle 1 reported LOITER after flying OFFBOARD (its companion then takes it back).
+    # It reached the vehicle: vehicle 1 reported LOITER after flying OFFBOARD,
+    # and stayed there: its companion does not fight the user's ground station.
     modes = [m.custom_mode for _, m in read_tlog(tmp_path / "flight" / "flight.tlog") if _is_vehicle_heartbeat(m, 1)]
     assert OFFBOARD in modes and LOITER in modes[modes.index(OFFBOARD) :]
+    after = modes[modes.index(LOITER, modes.index(OFFBOARD)) :]
+    assert OFFBOARD not in after, after
+    said = [e for e in summary["events"] if e["sysid"] == 1 and "by another: not taking it back" in e["what"]]
+    assert len(said) == 1 and said[0]["kind"] == "warning", summary["events"]
     outside = summary["gcs_out"]["from_outside"]
     assert outside["ids"] == ["255:230"] and outside["messages"] > 0 and outside["routed_datagrams"] > 0
 
