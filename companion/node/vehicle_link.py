@@ -58,8 +58,7 @@ POSITION_KINDS = ("LOCAL_POSITION_NED", "ODOMETRY")
 # (PX4's COM_OF_LOSS_T and ArduPilot's GUID_TIMEOUT default to 1 s and 3 s).
 SET_POINT_GAP_MS = 500
 # A mode change seen this long [ms] after such a pause may still be its
-# failsafe's: heartbeats come at 1 Hz of wall time, several simulated
-# seconds in a fast lockstep flight.
+# failsafe's, until the heartbeats' period is known (paused_lately).
 PAUSE_WINDOW_MS = 10_000
 
 
@@ -103,6 +102,8 @@ class VehicleLink:
         self.repeated = False  # the current state came again (lockstep: a datagram may be lost)
         self._last_command = None  # (stamp_ms, message class, its values) of the last set-point
         self.gap_end_ms: int | None = None  # the last set-point after a pause of SET_POINT_GAP_MS or more
+        self.heartbeat_ms: int | None = None  # the heartbeats' period in the vehicle's time (wall 1 Hz: sim X Hz)
+        self._heartbeat_ms: int | None = None
         self.period = period_s
         self.config = frame
         self.group_frame = frame.frame == "group"
@@ -178,6 +179,9 @@ class VehicleLink:
                     continue  # another component of this system (a camera, a gimbal), not the autopilot
                 self.mode = m.custom_mode
                 self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+                if self._heartbeat_ms is not None and self.last_ms > self._heartbeat_ms:
+                    self.heartbeat_ms = self.last_ms - self._heartbeat_ms  # its period in the vehicle's time
+                self._heartbeat_ms = self.last_ms
                 self.powered_off = m.system_status == mav.MAV_STATE_POWEROFF
                 if self.forced_profile is None:
                     self.profile = profile_of(m.autopilot)
@@ -274,6 +278,7 @@ class VehicleLink:
         self._att = self._pos = self._glob = None
         self._waiting_ms = -1
         self._last_command = None
+        self._heartbeat_ms = None  # its period is measured on the new clock
         if self.gps_clock:
             self.clock.rebooted()
         # A new boot, a new first fix: the old origin no longer holds, and
@@ -428,14 +433,18 @@ class VehicleLink:
         self._set_point(stamp_ms, mav.MAVLink_set_attitude_target_message, values)
         self.counters["attitude_targets"] += 1
 
-    def paused_lately(self, window_ms: int = PAUSE_WINDOW_MS) -> bool:
+    def paused_lately(self) -> bool:
         """Whether the set-points paused long enough for the vehicle's
         offboard-loss failsafe (or started only lately: a new link or a
-        reboot) within ``window_ms`` of its time: a mode change seen now may
-        be that failsafe's, reported by a heartbeat (1 Hz) since."""
+        reboot) within two heartbeat periods (and a second) of the
+        vehicle's time: a mode change seen now may be that failsafe's,
+        reported by a heartbeat since. Heartbeats come at 1 Hz of wall time,
+        several simulated seconds apart in a fast lockstep flight: without a
+        period measured yet, PAUSE_WINDOW_MS."""
         if self._last_command is None or self.gap_end_ms is None:
             return True
-        return self.last_ms - self.gap_end_ms < window_ms  # (negative: the board clock went back)
+        window = PAUSE_WINDOW_MS if self.heartbeat_ms is None else 2 * self.heartbeat_ms + 1000
+        return self.last_ms - self.gap_end_ms < window  # (negative: the board clock went back)
 
     def streaming(self) -> bool:
         """Whether set-points stream: the last one sent answered the latest state."""

@@ -287,7 +287,9 @@ def test_lockstep_companions_killed_and_restarted_before_and_after_the_failsafe_
     # while the new process loaded (the simulator holds for a companion that
     # comes back) and was taken back, before COM_OF_LOSS_T or by the failsafe.
     (drop,) = sitl["lockstep_drops"]["3"]
-    assert t_restart_3 - 0.011 <= drop["t_s"] < drop["back_t_s"], (drop, t_restart_3)
+    # (Dropped and back at one step: the new process was up by the step its
+    # silence ended in, which a busy machine's scheduling decides.)
+    assert t_restart_3 - 0.011 <= drop["t_s"] <= drop["back_t_s"], (drop, t_restart_3)
     for fs in sitl["failsafes"]["3"]:
         assert fs["t_s"] - fs["last_command_t_s"] == pytest.approx(1.0, abs=0.011), fs
     if not sitl["failsafes"]["3"]:
