@@ -241,6 +241,8 @@ def _main(argv: list[str] | None = None) -> int:
                 f"heliform-companion {args.sysid}: ready ({companion.warmup_s:.1f} s to load the kernels)", flush=True
             )
             companion.run(args.duration)
+            if companion.ended != "stopped":
+                print(f"heliform-companion {args.sysid}: the flight is over ({companion.ended})", flush=True)
     finally:
         if args.summary:
             companion.write_summary(args.summary)

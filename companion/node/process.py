@@ -221,17 +221,18 @@ class Companion:
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
                 self.ended = "duration"
                 break
-            # In a real fleet the last state's stamp falls short of that by the
-            # autopilot's estimator latency and its clock's error: near the end,
-            # a vehicle that says it powers off (the simulator's end) ends the
-            # run, and so do states that stop coming (not a lost link then).
-            if self._ending(duration_s):
-                if self.vehicle.powered_off:
-                    self.ended = "vehicle powered off"
-                    break
-                if not self.vehicle.alive(now, self.o.vehicle_timeout_s):
-                    self.ended = "vehicle silent"
-                    break
+            # A vehicle that says it powers off (MAV_STATE_POWEROFF: the
+            # simulator's end, with or without a --duration here) ends the run:
+            # the flight is over, its silence from now on no lost link.
+            if self.vehicle.powered_off:
+                self.ended = "vehicle powered off"
+                break
+            # In a real fleet the last state's stamp falls short of the end by
+            # the autopilot's estimator latency and its clock's error: near the
+            # end, states that stop coming end the run too (not a lost link).
+            if self._ending(duration_s) and not self.vehicle.alive(now, self.o.vehicle_timeout_s):
+                self.ended = "vehicle silent"
+                break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 perf.switch("publish")
                 self.net.plan = self._plan_to_share()
