@@ -274,7 +274,11 @@ class Simulator:
             if not gone or any(v.companion_booting for v in heard) or self._ready_wall is None:
                 self._ready_wall = now
             stuck = bool(heard) and now - self._ready_wall > self.options.ready_timeout_s
-            timed_out = (now - self.wall_start > self.options.start_timeout_s and not heard) or stuck
+            # Companions that hold for a leader whose first state never came
+            # (gone, or never started: companion.node.process) take no
+            # control until it comes: with only those heard, start now.
+            given_up = bool(heard) and all(v.companion_holding for v in heard)
+            timed_out = (now - self.wall_start > self.options.start_timeout_s and not heard) or stuck or given_up
             if all(v.mode == OFFBOARD for v in self.vehicles) or timed_out:
                 self._gate_open = True
                 self._gate_wall = time.monotonic()

@@ -32,7 +32,7 @@ from companion.core.geodesy import GeoPoint, LocalFrame
 from companion.mav.actuators import controls_to_input, input_to_controls
 from companion.mav.codec import REJECTIONS, Codec, mav
 from companion.mav.link import Address
-from companion.mav.protocol import COMPANION_COMPID, euler_to_quaternion, state_to_odometry
+from companion.mav.protocol import COMPANION_COMPID, HOLD_LEADER_LOST, euler_to_quaternion, state_to_odometry
 from companion.mav.signing import Signing
 from sim_backend.attitude_loop import AttitudeSetpoint
 from sim_backend.autopilot import FirmwareAutopilot, Param, firmware_params
@@ -220,6 +220,9 @@ class SimVehicle:
         # After a drop: wall time its companion was last heard loading (BOOT),
         # or first heard at all (a restarted companion).
         self.returned_wall: float | None = None
+        # Its last HEARTBEAT's custom_mode (the companion's state) said it
+        # holds for a leader lost: it takes no control now.
+        self.companion_holding = False
 
     # ------------------------------------------------------------ the world's view
 
@@ -310,6 +313,7 @@ class SimVehicle:
                 self.companion_idle = msg.system_status in (mav.MAV_STATE_BOOT, mav.MAV_STATE_STANDBY)
                 if self.lockstep_dropped and (self.companion_booting or self.returned_wall is None):
                     self.returned_wall = self.companion_heard
+                self.companion_holding = msg.custom_mode == HOLD_LEADER_LOST
             self._guarded(msg.get_type(), self._dispatch, msg, addr, t)
 
     def _heard(self, src: int, comp: int, addr: tuple[str, int], t: float) -> bool:

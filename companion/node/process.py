@@ -73,6 +73,10 @@ class CompanionOptions:
     lockstep: bool = False
     leader_timeout_s: float = 0.5  # older leader data (simulated s): hold
     lockstep_wait_s: float = 2.0  # lockstep: wait for a leader's state while it was heard this recently (wall s)
+    # A leader whose first state has not come this long (wall s) after the
+    # role was taken, and that is not heard now: hold (a lost leader), so a
+    # start never waits for a process that died or never started.
+    first_state_timeout_s: float = 10.0
     vehicle_timeout_s: float = 1.0  # no state for this long: report the link lost
     status_hz: float = 5.0
     residual_limit: float = 1e5  # |F| beyond this (or non-finite): re-initialize
@@ -534,6 +538,9 @@ class Companion:
             net.subscribe(sup.wanted_leaders() | neighbours, now)
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
+        if sup.role is not None and now - self._role_wall > self.o.first_state_timeout_s:
+            gone = [s for s in sup.role.leaders if s not in net.peers and not net.alive(s, now, self.o.lockstep_wait_s)]
+            sup.leaders_never_heard(v.t, gone, self.o.first_state_timeout_s)
         if v.x is not None and v.alive(now, self.o.vehicle_timeout_s):
             mode = sup.mode_request(now, v.meaning(), v.armed, net.peers, v.streaming())
             if mode is not None:

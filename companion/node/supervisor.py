@@ -176,6 +176,18 @@ class Supervisor:
         if self.state != WAITING or (self.role is not None and all(s in heard for s in self.role.leaders)):
             self.hold(HOLD_LEADER_LOST, t)
 
+    def leaders_never_heard(self, t: float, missing: Collection[int], waited_s: float) -> None:
+        """Leaders whose first state has not come ``waited_s`` (wall) after
+        the role was taken, and that are not heard at all now (gone, or never
+        started): the hold a lost leader makes (the vehicle stays in, or goes
+        to, its own position hold), named, until their states come."""
+        if self.state != WAITING or not missing:
+            return
+        self.counters["leaders_never_heard"] += 1
+        names = ", ".join(map(str, sorted(missing)))
+        self.texts.append((mav.MAV_SEVERITY_WARNING, f"no state from leader {names} in {waited_s:g} s"))
+        self.hold(HOLD_LEADER_LOST, t)
+
     def solved(self, t: float, ok: bool, f_norm: float) -> bool:
         """The outcome of one update; False (and a re-init hold) if it failed."""
         if not ok or not f_norm <= self.residual_limit:

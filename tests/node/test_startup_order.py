@@ -99,8 +99,9 @@ def test_a_leader_companion_gone_before_the_start_does_not_hold_the_gate(tmp_pat
     """The leader's companion is heard by its vehicle (a real socket sending
     its HEARTBEATs, as a process that then dies would) and falls silent
     before it shares a state: its follower is ready, has its role and never
-    takes control. The start gate opens 20 s after the leader's companion
-    fell silent, instead of holding t = 0 for ever, and the flight flies its
+    takes control. The start gate opens when the follower gives its leader
+    up (10 s after its role; else 20 s after the leader's companion fell
+    silent), instead of holding t = 0 for ever, and the flight flies its
     2 s with both vehicles in their own hover-hold. (While every companion
     that was heard is still heard, the gate waits for them: a user's ground
     station may give control late, tests/system/test_across_hosts.py.)"""
@@ -149,3 +150,53 @@ def test_a_leader_companion_gone_before_the_start_does_not_hold_the_gate(tmp_pat
     assert companion["state"] in ("waiting", "hold: leader lost"), companion["state"]
     # Both in their autopilots' hover-hold: still 10 m up (within 0.3 m).
     assert abs(rec[-1, 3] + 10.0) < 0.3 and abs(rec[-1, 19] + 10.4) < 0.3
+
+
+@pytest.mark.parametrize("leader", ["never started", "killed while loading"])
+def test_a_leader_never_heard_is_given_up_and_named(leader, tmp_path):
+    """The follower has its role; its leader's process never starts, or is
+    killed before it shares a state. After ``first_state_timeout_s`` (10 s
+    of wall time since the role) the follower says which leader it gave up
+    on (STATUSTEXT "no state from leader 1 in 10 s", and "hold: leader
+    lost") and holds as a lost leader makes it: cstate 2, its vehicle in its
+    own position hold, never taken. The start gate opens on it instead of
+    holding t = 0 for ever, the flight flies its 2 s, and the companion,
+    run without a duration, ends with its vehicle's power-off."""
+    import json
+
+    from companion.config.statelog import read_state_log
+    from companion.mav.protocol import HOLD_LEADER_LOST
+
+    log = tmp_path / "states.bin"
+    f = Flight(_scenario(tmp_path), tmp_path)
+    try:
+        f.start_sitl(state_log=log, duration=2.0)
+        if leader == "killed while loading":
+            f.start_companion(1, [1, 2], "--role", "leader")
+            f.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcSystem() == 1, 120)  # it lives
+            f.procs["c1"].kill()
+            f.wait("c1", timeout=10)
+        f.start_companion(2, [1, 2])
+        _assign(f, 2, BEHIND)
+        text = f.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2, 120)
+        _status(f, 2, "cstate", HOLD_LEADER_LOST)
+        assert f.wait("sitl", timeout=300) == 0, f.log("sitl")
+        assert f.wait("c2", timeout=60) == 0, f.log("companion2")
+        f.receive(0.5)
+    finally:
+        f.close()
+    assert text.text == "no state from leader 1 in 10 s", text.text
+    texts = [m.text for m in f.messages if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2]
+    assert "hold: leader lost" in texts and not [t for t in texts if "link lost" in t], texts
+    sitl = json.loads((tmp_path / "sitl.json").read_text())
+    assert sitl["counters"]["start_gate_timeouts"] == 1, sitl["counters"]
+    assert sitl["vehicles"]["2"].get("lockstep_misses", 0) == 0  # never waited for: never in OFFBOARD
+    _, rec = read_state_log(log)
+    assert len(rec) == 200  # the whole 2 s flown
+    companion = json.loads((tmp_path / "companion2.json").read_text())
+    assert companion["state"] == "hold: leader lost", companion["state"]
+    assert companion["counters"]["leaders_never_heard"] == 1, companion["counters"]
+    assert companion["counters"].get("mode_requests", 0) == 0  # no takeover asked for
+    assert companion["ended"] == "vehicle powered off"
+    # In its autopilot's hover-hold: still where it started, 10.4 m up (within 0.3 m).
+    assert abs(rec[-1, 19] + 10.4) < 0.3 and abs(rec[-1, 17] + 3.0) < 0.3
