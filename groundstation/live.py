@@ -22,7 +22,7 @@ from companion.config.loader import ConfigError
 from companion.mav.autopilots import profile_of
 from companion.mav.codec import mav
 from companion.mav.link import AddressError, parse_address
-from companion.mav.protocol import REASONS, STATE_NAMES, Role
+from companion.mav.protocol import COMPANION_COMPID, REASONS, STATE_NAMES, Role
 from companion.mav.signing import Signing
 from groundstation.flight import COMMANDS_FILE, GroundLink, assign_roles, plan_record, role_table, strict_json
 from groundstation.formation import Formation, load_formation, relabel
@@ -135,29 +135,54 @@ def _ground_link(ref: FlightRef) -> GroundLink:
     return GroundLink(None, 0, ref.signing, bind_host="127.0.0.1" if local else "0.0.0.0")
 
 
-def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
+def poll_status(ref: FlightRef, seconds: float = 3.0) -> dict[int, dict]:
     """One look at every helicopter: its vehicle's heartbeat and its
-    companion's status values."""
+    companion's state and status values.
+
+    Each is asked (MAV_CMD_REQUEST_MESSAGE for its HEARTBEAT, again every
+    ``REQUEST_EVERY_S`` until it answers; a companion also sends a status
+    report at once to a ground station it hears for the first time), so a
+    running process answers within a round trip however slowly the flight's
+    clock goes: a lockstep flight paced slow, or one whose clock stands
+    still (the start gate), sends its own heartbeat and reports seconds of
+    wall time apart. The look ends once everyone answered, or after
+    ``seconds``: who is silent then is gone (or unreachable)."""
     link = _ground_link(ref)
     try:
         hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
-        for addr in list(ref.companions.values()) + list(ref.vehicles.values()):
+        asked = [(s, addr, COMPANION_COMPID) for s, addr in ref.companions.items()]
+        asked += [(s, addr, mav.MAV_COMP_ID_AUTOPILOT1) for s, addr in ref.vehicles.items()]
+        for _, addr, _ in asked:
             link.send(hb, addr)
         rows: dict[int, dict] = {s: {} for s in sorted(set(ref.companions) | set(ref.vehicles))}
         end = time.monotonic() + seconds
+        next_ask = 0.0
         while time.monotonic() < end:
-            for m in link.drain(0.1):
+            now = time.monotonic()
+            waiting = [(s, addr, comp) for s, addr, comp in asked if not _answered(rows.get(s, {}), comp)]
+            if not waiting:
+                break
+            if now >= next_ask:
+                next_ask = now + REQUEST_EVERY_S
+                for s, addr, comp in waiting:
+                    link.send(_heartbeat_request(s, comp), addr)
+            for m in link.drain(0.05):
                 s = m.get_srcSystem()
                 row = rows.setdefault(s, {})
                 kind = m.get_type()
                 comp = m.get_srcComponent()
-                if comp == 1:
+                if comp == mav.MAV_COMP_ID_AUTOPILOT1:
                     row["vehicle_seen"] = time.monotonic()
                     if kind == "HEARTBEAT":
                         row["mode"] = _mode_name(m)
                         row["armed"] = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
                     elif kind == "LOCAL_POSITION_NED":
                         row["vehicle_t_s"] = m.time_boot_ms / 1000.0
+                elif comp == COMPANION_COMPID and kind == "HEARTBEAT":
+                    row["companion_state"] = (
+                        "loading" if m.system_status == mav.MAV_STATE_BOOT else STATE_NAMES.get(m.custom_mode, "?")
+                    )
+                    row.setdefault("companion_seen", time.monotonic())
                 elif kind in ("NAMED_VALUE_FLOAT", "NAMED_VALUE_INT"):
                     row.setdefault("companion", {})[m.name] = m.value
                     row["companion_seen"] = time.monotonic()
@@ -179,6 +204,25 @@ def poll_status(ref: FlightRef, seconds: float = 1.5) -> dict[int, dict]:
         link.close()
 
 
+REQUEST_EVERY_S = 0.5  # a request (or its answer) lost on a busy machine is asked again
+
+
+def _heartbeat_request(sysid: int, compid: int):
+    return mav.MAVLink_command_long_message(
+        sysid, compid, mav.MAV_CMD_REQUEST_MESSAGE, 0, mav.MAVLINK_MSG_ID_HEARTBEAT, 0, 0, 0, 0, 0, 0
+    )
+
+
+def _answered(row: dict, compid: int) -> bool:
+    """Whether a helicopter's companion (its state and a status report) or
+    its vehicle (its mode and a position) has answered in full."""
+    if compid == COMPANION_COMPID:
+        # One loading its kernels has no report to send yet: its heartbeat is the answer.
+        state = row.get("companion_state")
+        return state == "loading" or (state is not None and "cstate" in row.get("companion", {}))
+    return "mode" in row and "vehicle_t_s" in row
+
+
 def format_status(rows: dict[int, dict]) -> str:
     lines = [
         f"{'heli':>4} {'mode':10} {'armed':5} {'link s':>6} {'companion':18} {'role':18} {'error m':>7} {'solve us':>8}"
@@ -189,7 +233,8 @@ def format_status(rows: dict[int, dict]) -> str:
         if "role" in c and c["role"] >= 0:
             leaders = [int(v) for v in (c.get("lead1", 0), c.get("lead2", 0)) if v]
             role = SCHEMES.get(int(c["role"]), "?") + (f" of {','.join(map(str, leaders))}" if leaders else "")
-        state = STATE_NAMES.get(int(c["cstate"]), "?") if "cstate" in c else "no answer"
+        # The state its heartbeat answered (also while it loads its kernels), else its report's.
+        state = r.get("companion_state") or (STATE_NAMES.get(int(c["cstate"]), "?") if "cstate" in c else "no answer")
         err = c.get("ferr_m", math.nan)
         sol = c.get("solve_us", math.nan)
         link = r.get("vehicle_age_s")

@@ -73,6 +73,9 @@ class FormationNetwork:
         self.known: set[int] = set()  # system ids heard publishing a state
         self.gcs_addrs: dict[tuple[str, int], float] = {}  # ground stations heard, until silent GCS_TIMEOUT_S
         self.gcs_network: set[tuple[str, int]] = set()  # addresses that turned out to be ground stations
+        # Ground stations newly heard by their HEARTBEAT (not --network
+        # entries): each is sent one status report at once (``take_new_ground``).
+        self.new_ground: list[tuple[str, int]] = []
         self.subscribers: dict[tuple[str, int], float] = {}  # who asked for our state stream, until when
         self.own: tuple[np.ndarray, int] | None = None  # our last state and its time [µs]
         self.plans: dict[int, Plan] = {}  # the newest plan every peer shared, by system id
@@ -265,10 +268,19 @@ class FormationNetwork:
             elif kind == "TIMESYNC" and m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
                 out.append((m, addr))  # the group clock without GPS time (groupclock.TimeSync)
             elif kind == "HEARTBEAT" and m.type == mav.MAV_TYPE_GCS:
+                if addr not in self.gcs_addrs and addr not in self.network and addr not in self.new_ground:
+                    self.new_ground.append(addr)
                 self.ground_station(addr, now)
             elif kind == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPID and src != self.sysid:
                 self.peer_cstate[src] = m.custom_mode
         return out
+
+    def take_new_ground(self) -> list[tuple[str, int]]:
+        """The ground stations first heard since the last call ('heliform-gcs
+        status' asks with a HEARTBEAT and listens a moment: it must not wait
+        for the next report of a clock that may stand still)."""
+        new, self.new_ground = self.new_ground, []
+        return new
 
     def ground_station(self, addr: tuple[str, int], now: float) -> None:
         self.gcs_addrs[addr] = now

@@ -567,6 +567,13 @@ class Companion:
         v = self.vehicle
         if v.x is not None and self._reports.due(v.t, now, self.sup.role is not None, not self._unsolved()):
             self.net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
+        for addr in self.net.take_new_ground():
+            # At once, to that station alone (the reports of the flight's
+            # record keep their clock): a lockstep flight paced slow, or a
+            # clock that stands still (the start gate), sends its next one
+            # seconds later.
+            if v.x is not None:
+                self.net.send_bytes(status_frames(self.codec, self._status()), addr)
 
     def _heartbeat_msg(self):
         """STANDBY without a role, ACTIVE with one; custom_mode: the cstate."""

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -11,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from support.flight import free_block
+from support.flight import free_block, write_scenario
 
 from groundstation.analysis import read_tlog, status_series
+from groundstation.live import _alive
 
 ROOT = Path(__file__).resolve().parents[2]
 GCS = [sys.executable, "-m", "groundstation.cli"]
@@ -367,3 +370,81 @@ def test_live_commands_without_a_flight_say_so(tmp_path):
         [*GCS, "plot", str(tmp_path / "none.tlog")], cwd=ROOT, capture_output=True, text=True, timeout=60
     )
     assert rc.returncode == 2 and "no such file" in rc.stderr
+
+
+def _status_of(out: Path, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*GCS, "status", "--flight", str(out), *extra], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
+
+
+def test_status_answers_for_every_running_companion_and_no_answer_for_a_killed_one(tmp_path):
+    """A lockstep flight paced at a tenth of real time: its vehicles'
+    HEARTBEATs (1 Hz of simulated time) come 10 s of wall time apart and the
+    companions' reports (5 Hz) 2 s apart, longer than a look lasts. Every
+    helicopter is asked, so every running process answers each look: mode,
+    armed, its companion's state and role. After companion 3 is killed only
+    its companion says "no answer" (its vehicle still answers)."""
+    vehicles = [
+        {"sysid": 1, "north_m": 0.0, "east_m": 0.0, "down_m": -10.0},
+        {"sysid": 2, "north_m": -4.0, "east_m": -3.0, "down_m": -10.0},
+        {"sysid": 3, "north_m": -4.0, "east_m": 3.0, "down_m": -10.0},
+    ]
+    formation = {
+        "schema": "heliform/formation/1",
+        "name": "three",
+        "min_separation_m": 2.0,
+        "helicopters": {
+            1: {"role": "leader"},
+            2: {"scheme": "l-alpha", "leader": 1, "l_m": 5.0, "alpha_deg": 217},
+            3: {"scheme": "l-alpha", "leader": 1, "l_m": 5.0, "alpha_deg": 143},
+        },
+    }
+    scenario = write_scenario(tmp_path / "three.yaml", vehicles, duration=600.0, formation=formation)
+    out = tmp_path / "run"
+    paced = ["--speedup", "0.1", "--base-port", str(free_block())]
+    fly = subprocess.Popen(
+        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", "--no-plots", "--gcs-out", "none", *paced],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not ((out / "flight.json").exists() and '"flying"' in (out / "flight.json").read_text()):
+            assert fly.poll() is None and time.monotonic() < deadline, fly.communicate()
+            time.sleep(0.5)
+        while True:  # until all three fly (the start gate, the takeover)
+            rows = strict_loads(_status_of(out, "--json").stdout or "{}")
+            if len(rows) == 3 and all(r.get("companion_state") == "flying" for r in rows.values()):
+                break
+            assert fly.poll() is None and time.monotonic() < deadline, (rows, fly.communicate())
+        for _ in range(3):  # every look, not a lucky one
+            st = _status_of(out, "--json")
+            assert st.returncode == 0, st.stderr
+            rows = strict_loads(st.stdout)
+            assert sorted(rows) == ["1", "2", "3"], rows
+            for s, r in rows.items():
+                assert r["mode"] == "OFFBOARD" and r["armed"], (s, r)
+                assert r["companion_state"] == "flying", (s, r)
+                assert r["companion"]["role"] == (0 if s == "1" else 1), (s, r)
+        pid = json.loads((out / "flight.json").read_text())["pids"]["companion3"]
+        os.kill(pid, signal.SIGKILL)
+        while _alive(pid):  # a zombie counts as gone
+            time.sleep(0.1)
+        rows = strict_loads(_status_of(out, "--json").stdout)
+        assert "companion_state" not in rows["3"] and "companion" not in rows["3"], rows["3"]
+        assert "mode" in rows["3"], rows["3"]  # its vehicle (in its failsafe soon) answers
+        for s in ("1", "2"):
+            assert rows[s]["companion_state"] == "flying", rows[s]
+        table = _status_of(out).stdout.splitlines()
+        lines = {line.split()[0]: line for line in table[1:]}
+        assert "no answer" in lines["3"] and "no answer" not in lines["1"] + lines["2"], table
+    finally:
+        fly.send_signal(signal.SIGINT)
+        try:
+            fly.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            fly.kill()
+            fly.communicate()
