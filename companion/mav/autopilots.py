@@ -47,6 +47,11 @@ class AutopilotProfile:
     offboard_loss_default_s: float
     hover_thrust_param: str
     hover_thrust_default: float  # the parameter's firmware default (normalized thrust that hovers)
+    # SET_ATTITUDE_TARGET from the controller's plan: how far along the plan
+    # the set-point is taken (about the lag of the firmware's attitude loop),
+    # and whether the plan's body rates go with it (else marked ignored).
+    attitude_lookahead_s: float = 0.15
+    attitude_rates: bool = True
 
     def mode(self, meaning: str) -> int:
         return self.modes[meaning]
@@ -111,6 +116,10 @@ PX4 = AutopilotProfile(
     offboard_loss_default_s=1.0,
     hover_thrust_param="MPC_THR_HOVER",
     hover_thrust_default=0.5,
+    # With an attitude PX4 flies it alone (the rates only when it is
+    # ignored): 1/MC_ROLL_P (0.15 s) ahead.
+    attitude_lookahead_s=0.15,
+    attitude_rates=True,
 )
 
 _ACM = {"STABILIZE": 0, "ACRO": 1, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9}
@@ -128,6 +137,14 @@ ARDUPILOT = AutopilotProfile(
     offboard_loss_default_s=3.0,
     hover_thrust_param="MOT_THST_HOVER",
     hover_thrust_default=0.35,
+    # GUIDED adds a target's body rates to its attitude loop's rate
+    # set-point: the plan's rates 0.15 s ahead on top of the P on the gap
+    # to the plan's attitude there drove every rotation twice (a follower
+    # metres off its slot pitched past 50 degrees in half a second and its
+    # solve diverged). Attitude alone, 1/ATC_ANG_P (0.22 s) and the rate
+    # loop's lag ahead.
+    attitude_lookahead_s=0.25,
+    attitude_rates=False,
 )
 
 PROFILES = {p.name: p for p in (PX4, ARDUPILOT)}

@@ -93,7 +93,9 @@ class CompanionOptions:
 # Attitude output: the plan's state this far ahead is the set-point. The
 # autopilot's attitude loop follows a set-point with a lag of about 1/P
 # (PX4 MC_ROLL_P 6.5: 0.15 s); a set-point that far along the plan makes
-# the attitude flown the one the controller planned for now.
+# the attitude flown the one the controller planned for now. Each firmware's
+# own is its profile's (``AutopilotProfile.attitude_lookahead_s``); this one
+# serves until the firmware is known.
 ATTITUDE_LOOKAHEAD_S = 0.15
 # The last stretch of a flight with a known duration in which states that stop
 # coming end the run quietly (its end, not a lost link).
@@ -318,18 +320,23 @@ class Companion:
             if x is None:
                 x = hover_trim(self.params, float(v.x[8])).state.copy()
                 x[8] = v.x[8]
-            v.attitude(stamp_ms, x[6:9], x[9:12], float(u[2]), self.params)
+            rates = x[9:12] if v.profile is None or v.profile.attitude_rates else None
+            v.attitude(stamp_ms, x[6:9], rates, float(u[2]), self.params)
         self.perf.switch(left)
 
     def _planned_state(self) -> np.ndarray | None:
-        """The controller's predicted state ``ATTITUDE_LOOKAHEAD_S`` ahead:
-        its last rollout over the horizon (Eq. (18)), between its nodes."""
+        """The controller's predicted state the firmware's attitude lag
+        ahead (``AutopilotProfile.attitude_lookahead_s``;
+        ``ATTITUDE_LOOKAHEAD_S`` while the firmware is not known): its last
+        rollout over the horizon (Eq. (18)), between its nodes."""
         ctrl = self.step.controller
         xs = ctrl.predicted_states
         dtau = ctrl.horizon_dt
         if not (dtau > 0 and np.all(np.isfinite(xs))):
             return None
-        s = min(ATTITUDE_LOOKAHEAD_S / dtau, xs.shape[0] - 1.0)
+        profile = self.vehicle.profile
+        ahead = profile.attitude_lookahead_s if profile is not None else ATTITUDE_LOOKAHEAD_S
+        s = min(ahead / dtau, xs.shape[0] - 1.0)
         i = min(int(s), xs.shape[0] - 2)
         f = s - i
         return xs[i] + f * (xs[i + 1] - xs[i])

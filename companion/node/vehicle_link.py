@@ -51,6 +51,13 @@ MAX_DATAGRAMS_PER_PUMP = 256
 MAX_EXTRAPOLATION_S = 0.5  # a position older than this at the control instant is no position
 ATTITUDE_KINDS = ("ATTITUDE", "ATTITUDE_QUATERNION", "ODOMETRY")
 POSITION_KINDS = ("LOCAL_POSITION_NED", "ODOMETRY")
+# SET_ATTITUDE_TARGET.type_mask: body roll, pitch and yaw rate ignored.
+IGNORE_BODY_RATES = (
+    mav.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+    | mav.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE
+    | mav.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+)
+_NO_RATES = np.zeros(3)
 
 
 class VehicleLink:
@@ -398,17 +405,19 @@ class VehicleLink:
         self.counters["commands"] += 1
 
     def attitude(
-        self, stamp_ms: int, euler: np.ndarray, rates: np.ndarray, main_thrust_n: float, params: HeliParams
+        self, stamp_ms: int, euler: np.ndarray, rates: np.ndarray | None, main_thrust_n: float, params: HeliParams
     ) -> None:
         """SET_ATTITUDE_TARGET for step ``stamp_ms``: attitude (roll, pitch,
-        yaw [rad]), body rates [rad/s] and the main thrust [N], normalized
-        by the firmware's hover-thrust parameter (its default until read)."""
+        yaw [rad]), body rates [rad/s] (None: marked ignored) and the main
+        thrust [N], normalized by the firmware's hover-thrust parameter (its
+        default until read)."""
         hover = self.hover_thrust
         if hover is None:
             hover = self.profile.hover_thrust_default if self.profile is not None else 0.5
             self.counters["hover_thrust_assumed"] += 1
+        mask, rates = (0, rates) if rates is not None else (IGNORE_BODY_RATES, _NO_RATES)
         q, body, thrust = attitude_target(euler, rates, main_thrust_n, params, hover)
-        values = (stamp_ms, self.sysid, 1, 0, q, *body, thrust)
+        values = (stamp_ms, self.sysid, 1, mask, q, *body, thrust)
         self._set_point(stamp_ms, mav.MAVLink_set_attitude_target_message, values)
         self.counters["attitude_targets"] += 1
 

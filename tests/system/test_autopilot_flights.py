@@ -1,22 +1,28 @@
 """Companions against each autopilot profile, all as processes: every
-accepted profile and output flies the two-helicopter formation, and a
-companion neither arms nor takes control unless it is told to."""
+accepted profile and output flies the two-helicopter formation, the paper's
+six start cleanly on attitude targets on both profiles, and a companion
+neither arms nor takes control unless it is told to."""
 
 from __future__ import annotations
 
 import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 from pymavlink import mavutil
-from support.flight import Flight, write_scenario
+from support.flight import ROOT, Flight, free_block, write_scenario
 from support.mavclient import MavClient
 
 from companion.config.loader import load_heli_params
+from companion.config.scenario import load_scenario
 from companion.config.statelog import read_state_log
 from companion.core.formation import formation_output
 from companion.mav.codec import mav
+from groundstation.formation import formation_of
+from groundstation.rows import follower_errors
 
 BEHIND = ["--scheme", "l-alpha", "--leader", "1", "--params", "4,180,0,0"]
 SLOT = np.array([4.0, math.pi, 0.0, 0.0])
@@ -111,3 +117,45 @@ def test_a_companion_neither_arms_nor_takes_control_unless_told(tmp_path):
     c2 = json.loads((tmp_path / "companion2.json").read_text())["counters"]
     assert c1.get("arm_requests", 0) == 0 and c1.get("mode_requests", 0) >= 1
     assert c2.get("arm_requests", 0) == 0 and c2.get("mode_requests", 0) == 0
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+def test_the_paper_six_start_cleanly_on_attitude_targets(autopilot, tmp_path):
+    """``heliform-gcs fly --autopilot X --output attitude``, the paper's six
+    for 8 s: the followers start 0.7-2 m off their slots and close in with
+    no hold (leader lost or re-init), no lost vehicle link and nobody
+    silent; by the last second every follower is within 0.15 m of its slot
+    (truth, states.bin). On ArduPilot the set-points once carried the
+    plan's body rates, which GUIDED feeds forward on top of its attitude
+    loop: the l-l follower pitched past 50 degrees in half a second, its
+    residual passed 1e5 and it held at t = 0.4 s."""
+    out = tmp_path / "run"
+    quiet = ["--no-progress", "--no-plots", "--gcs-out", "none", "--base-port", str(free_block())]
+    flight = ["--autopilot", autopilot, "--output", "attitude", "--duration", "8"]
+    r = subprocess.run(
+        [sys.executable, "-m", "groundstation.cli", "fly", "--out", str(out), *quiet, *flight],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "hold" not in r.stdout + r.stderr and "link lost" not in r.stdout + r.stderr, r.stdout + r.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["events"] == [], summary["events"]
+    for s in range(1, 7):
+        companion = json.loads((out / f"companion{s}.json").read_text())
+        counters = companion["counters"]
+        for bad in ("holds", "reinits", "vehicle_lost", "controller_errors"):
+            assert counters.get(bad, 0) == 0, (s, bad, counters)
+        assert companion["state"] == "flying", (s, companion["state"])
+        assert counters["attitude_targets"] >= 790, counters  # every step answered with a set-point
+    header, rec = read_state_log(out / "states.bin")
+    assert rec.shape[0] == 800
+    scenario = load_scenario(None)
+    n = len(header["sysids"])
+    states = rec[:, 1:].reshape(len(rec), n, 16)[:, :, :12]
+    errors = follower_errors(states, header["sysids"], formation_of(scenario).roles, scenario.params)
+    assert sorted(errors) == [2, 3, 4, 5, 6]
+    for s, e in errors.items():
+        assert e[0] > 0.5 and np.max(e[-100:]) < 0.15, (s, e[0], np.max(e[-100:]))
