@@ -84,6 +84,7 @@ class Supervisor:
     may_take_control: bool = False  # --take-control: ask for OFFBOARD
     counters: Counter = field(default_factory=Counter)
     texts: list[tuple[int, str]] = field(default_factory=list)
+    _resume: int = WAITING  # the state to go back to when a lost vehicle link is back
 
     # ------------------------------------------------------------ roles
 
@@ -221,11 +222,14 @@ class Supervisor:
     def vehicle_link(self, alive: bool) -> None:
         """Whether the vehicle's states are coming (``alive``)."""
         if not alive and self.state != VEHICLE_LOST:
+            self._resume = self.state
             self.state = VEHICLE_LOST
             self.counters["vehicle_lost"] += 1
             self.texts.append((mav.MAV_SEVERITY_ERROR, "vehicle link lost: no state"))
         elif alive and self.state == VEHICLE_LOST:
-            self.state = FLYING if self.role is not None else WAITING
+            # Back to where it was: a role not flown yet still waits (its
+            # leaders may be given up), a hold still holds until it ends.
+            self.state = self._resume if self.role is not None else WAITING
             self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
 
     def mode_request(

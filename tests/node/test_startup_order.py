@@ -178,15 +178,24 @@ def test_a_leader_never_heard_is_given_up_and_named(leader, tmp_path):
             f.wait("c1", timeout=10)
         f.start_companion(2, [1, 2])
         _assign(f, 2, BEHIND)
-        text = f.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2, 120)
-        _status(f, 2, "cstate", HOLD_LEADER_LOST)
+        # The flight may fly its 2 s and end within one look at the socket:
+        # what came with the text counts too (history).
+        f.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2, 120)
+        f.wait_for(
+            lambda m: (
+                (m.get_type(), m.get_srcSystem(), getattr(m, "name", None), getattr(m, "value", None))
+                == ("NAMED_VALUE_INT", 2, "cstate", HOLD_LEADER_LOST)
+            ),
+            120,
+            history=True,
+        )
         assert f.wait("sitl", timeout=300) == 0, f.log("sitl")
         assert f.wait("c2", timeout=60) == 0, f.log("companion2")
         f.receive(0.5)
     finally:
         f.close()
-    assert text.text == "no state from leader 1 in 10 s", text.text
     texts = [m.text for m in f.messages if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2]
+    assert texts[0] == "no state from leader 1 in 10 s", texts
     assert "hold: leader lost" in texts and not [t for t in texts if "link lost" in t], texts
     sitl = json.loads((tmp_path / "sitl.json").read_text())
     assert sitl["counters"]["start_gate_timeouts"] == 1, sitl["counters"]

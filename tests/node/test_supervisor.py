@@ -160,6 +160,20 @@ def test_vehicle_lost_and_back():
     idle.vehicle_link(alive=False)
     idle.vehicle_link(alive=True)
     assert idle.state == WAITING
+    # A role not flown yet (a start gate, a busy machine's second of silence)
+    # still waits, and a leader that never comes is still given up.
+    new = follower()
+    new.taken(BEHIND_1)
+    new.vehicle_link(alive=False)
+    new.vehicle_link(alive=True)
+    assert new.state == WAITING
+    new.leaders_never_heard(0.0, [1], 10.0)
+    assert new.state == HOLD_LEADER_LOST and new.counters["leaders_never_heard"] == 1
+    assert texts(new)[-2:] == ["no state from leader 1 in 10 s", "hold: leader lost"]
+    # A hold still holds when the link is back (its rejoin resets the controller).
+    new.vehicle_link(alive=False)
+    new.vehicle_link(alive=True)
+    assert new.state == HOLD_LEADER_LOST and new.in_hold()
 
 
 def test_mode_requests_are_retried_until_the_vehicle_confirms():
