@@ -152,19 +152,25 @@ def poll_status(ref: FlightRef, seconds: float = 3.0) -> dict[int, dict]:
         hb = mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3)
         asked = [(s, addr, COMPANION_COMPID) for s, addr in ref.companions.items()]
         asked += [(s, addr, mav.MAV_COMP_ID_AUTOPILOT1) for s, addr in ref.vehicles.items()]
+        # A vehicle known only by its companion's address (a router such as
+        # MAVProxy there forwards the request; a companion drops it): asked,
+        # but not waited for beyond MIN_LOOK_S.
+        routed = [(s, addr, mav.MAV_COMP_ID_AUTOPILOT1) for s, addr in ref.companions.items() if s not in ref.vehicles]
         for _, addr, _ in asked:
             link.send(hb, addr)
         rows: dict[int, dict] = {s: {} for s in sorted(set(ref.companions) | set(ref.vehicles))}
-        end = time.monotonic() + seconds
+        start = time.monotonic()
+        end = start + seconds
         next_ask = 0.0
         while time.monotonic() < end:
             now = time.monotonic()
             waiting = [(s, addr, comp) for s, addr, comp in asked if not _answered(rows.get(s, {}), comp)]
-            if not waiting:
+            unrouted = [(s, addr, comp) for s, addr, comp in routed if not _answered(rows.get(s, {}), comp)]
+            if not waiting and (not unrouted or now - start >= MIN_LOOK_S):
                 break
             if now >= next_ask:
                 next_ask = now + REQUEST_EVERY_S
-                for s, addr, comp in waiting:
+                for s, addr, comp in waiting + unrouted:
                     link.send(_heartbeat_request(s, comp), addr)
             for m in link.drain(0.05):
                 s = m.get_srcSystem()
@@ -205,6 +211,7 @@ def poll_status(ref: FlightRef, seconds: float = 3.0) -> dict[int, dict]:
 
 
 REQUEST_EVERY_S = 0.5  # a request (or its answer) lost on a busy machine is asked again
+MIN_LOOK_S = 1.5  # how long a vehicle known by no address of its own is listened for
 
 
 def _heartbeat_request(sysid: int, compid: int):
