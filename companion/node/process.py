@@ -73,6 +73,10 @@ class CompanionOptions:
     lockstep: bool = False
     leader_timeout_s: float = 0.5  # older leader data (simulated s): hold
     lockstep_wait_s: float = 2.0  # lockstep: wait for a leader's state while it was heard this recently (wall s)
+    # A leader whose first state has not come this long (wall s) after the
+    # role was taken, and that is not heard now: hold (a lost leader), so a
+    # start never waits for a process that died or never started.
+    first_state_timeout_s: float = 10.0
     vehicle_timeout_s: float = 1.0  # no state for this long: report the link lost
     status_hz: float = 5.0
     residual_limit: float = 1e5  # |F| beyond this (or non-finite): re-initialize
@@ -89,7 +93,9 @@ class CompanionOptions:
 # Attitude output: the plan's state this far ahead is the set-point. The
 # autopilot's attitude loop follows a set-point with a lag of about 1/P
 # (PX4 MC_ROLL_P 6.5: 0.15 s); a set-point that far along the plan makes
-# the attitude flown the one the controller planned for now.
+# the attitude flown the one the controller planned for now. Each firmware's
+# own is its profile's (``AutopilotProfile.attitude_lookahead_s``); this one
+# serves until the firmware is known.
 ATTITUDE_LOOKAHEAD_S = 0.15
 # The last stretch of a flight with a known duration in which states that stop
 # coming end the run quietly (its end, not a lost link).
@@ -221,17 +227,18 @@ class Companion:
             if duration_s is not None and self.vehicle.t >= duration_s - 1.5 * self.period:
                 self.ended = "duration"
                 break
-            # In a real fleet the last state's stamp falls short of that by the
-            # autopilot's estimator latency and its clock's error: near the end,
-            # a vehicle that says it powers off (the simulator's end) ends the
-            # run, and so do states that stop coming (not a lost link then).
-            if self._ending(duration_s):
-                if self.vehicle.powered_off:
-                    self.ended = "vehicle powered off"
-                    break
-                if not self.vehicle.alive(now, self.o.vehicle_timeout_s):
-                    self.ended = "vehicle silent"
-                    break
+            # A vehicle that says it powers off (MAV_STATE_POWEROFF: the
+            # simulator's end, with or without a --duration here) ends the run:
+            # the flight is over, its silence from now on no lost link.
+            if self.vehicle.powered_off:
+                self.ended = "vehicle powered off"
+                break
+            # In a real fleet the last state's stamp falls short of the end by
+            # the autopilot's estimator latency and its clock's error: near the
+            # end, states that stop coming end the run too (not a lost link).
+            if self._ending(duration_s) and not self.vehicle.alive(now, self.o.vehicle_timeout_s):
+                self.ended = "vehicle silent"
+                break
             if self._pump(min(self._next_heartbeat - now, 0.05) if self.vehicle.x is not None else 0.1):
                 perf.switch("publish")
                 self.net.plan = self._plan_to_share()
@@ -313,18 +320,23 @@ class Companion:
             if x is None:
                 x = hover_trim(self.params, float(v.x[8])).state.copy()
                 x[8] = v.x[8]
-            v.attitude(stamp_ms, x[6:9], x[9:12], float(u[2]), self.params)
+            rates = x[9:12] if v.profile is None or v.profile.attitude_rates else None
+            v.attitude(stamp_ms, x[6:9], rates, float(u[2]), self.params)
         self.perf.switch(left)
 
     def _planned_state(self) -> np.ndarray | None:
-        """The controller's predicted state ``ATTITUDE_LOOKAHEAD_S`` ahead:
-        its last rollout over the horizon (Eq. (18)), between its nodes."""
+        """The controller's predicted state the firmware's attitude lag
+        ahead (``AutopilotProfile.attitude_lookahead_s``;
+        ``ATTITUDE_LOOKAHEAD_S`` while the firmware is not known): its last
+        rollout over the horizon (Eq. (18)), between its nodes."""
         ctrl = self.step.controller
         xs = ctrl.predicted_states
         dtau = ctrl.horizon_dt
         if not (dtau > 0 and np.all(np.isfinite(xs))):
             return None
-        s = min(ATTITUDE_LOOKAHEAD_S / dtau, xs.shape[0] - 1.0)
+        profile = self.vehicle.profile
+        ahead = profile.attitude_lookahead_s if profile is not None else ATTITUDE_LOOKAHEAD_S
+        s = min(ahead / dtau, xs.shape[0] - 1.0)
         i = min(int(s), xs.shape[0] - 2)
         f = s - i
         return xs[i] + f * (xs[i + 1] - xs[i])
@@ -533,6 +545,9 @@ class Companion:
             net.subscribe(sup.wanted_leaders() | neighbours, now)
         net.expire(now)
         self._take(sup.pending_ready(net.peers))
+        if sup.role is not None and now - self._role_wall > self.o.first_state_timeout_s:
+            gone = [s for s in sup.role.leaders if s not in net.peers and not net.alive(s, now, self.o.lockstep_wait_s)]
+            sup.leaders_never_heard(v.t, gone, self.o.first_state_timeout_s)
         if v.x is not None and v.alive(now, self.o.vehicle_timeout_s):
             mode = sup.mode_request(now, v.meaning(), v.armed, net.peers, v.streaming(), v.paused_lately())
             if mode is not None:
@@ -559,6 +574,13 @@ class Companion:
         v = self.vehicle
         if v.x is not None and self._reports.due(v.t, now, self.sup.role is not None, not self._unsolved()):
             self.net.broadcast(status_frames(self.codec, self._status()), ground_only=True)
+        for addr in self.net.take_new_ground():
+            # At once, to that station alone (the reports of the flight's
+            # record keep their clock): a lockstep flight paced slow, or a
+            # clock that stands still (the start gate), sends its next one
+            # seconds later.
+            if v.x is not None:
+                self.net.send_bytes(status_frames(self.codec, self._status()), addr)
 
     def _heartbeat_msg(self):
         """STANDBY without a role, ACTIVE with one; custom_mode: the cstate."""

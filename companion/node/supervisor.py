@@ -92,6 +92,7 @@ class Supervisor:
     last_armed: bool = False
     counters: Counter = field(default_factory=Counter)
     texts: list[tuple[int, str]] = field(default_factory=list)
+    _resume: int = WAITING  # the state to go back to when a lost vehicle link is back
 
     # ------------------------------------------------------------ roles
 
@@ -185,6 +186,18 @@ class Supervisor:
         if self.state != WAITING or (self.role is not None and all(s in heard for s in self.role.leaders)):
             self.hold(HOLD_LEADER_LOST, t)
 
+    def leaders_never_heard(self, t: float, missing: Collection[int], waited_s: float) -> None:
+        """Leaders whose first state has not come ``waited_s`` (wall) after
+        the role was taken, and that are not heard at all now (gone, or never
+        started): the hold a lost leader makes (the vehicle stays in, or goes
+        to, its own position hold), named, until their states come."""
+        if self.state != WAITING or not missing:
+            return
+        self.counters["leaders_never_heard"] += 1
+        names = ", ".join(map(str, sorted(missing)))
+        self.texts.append((mav.MAV_SEVERITY_WARNING, f"no state from leader {names} in {waited_s:g} s"))
+        self.hold(HOLD_LEADER_LOST, t)
+
     def solved(self, t: float, ok: bool, f_norm: float) -> bool:
         """The outcome of one update; False (and a re-init hold) if it failed."""
         if not ok or not f_norm <= self.residual_limit:
@@ -220,11 +233,14 @@ class Supervisor:
         if not alive:
             self.last_mode = None  # what the vehicle did meanwhile is not known: no override judged on it
         if not alive and self.state != VEHICLE_LOST:
+            self._resume = self.state
             self.state = VEHICLE_LOST
             self.counters["vehicle_lost"] += 1
             self.texts.append((mav.MAV_SEVERITY_ERROR, "vehicle link lost: no state"))
         elif alive and self.state == VEHICLE_LOST:
-            self.state = FLYING if self.role is not None else WAITING
+            # Back to where it was: a role not flown yet still waits (its
+            # leaders may be given up), a hold still holds until it ends.
+            self.state = self._resume if self.role is not None else WAITING
             self.texts.append((mav.MAV_SEVERITY_INFO, "vehicle link back"))
 
     def mode_request(
