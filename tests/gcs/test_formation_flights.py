@@ -225,3 +225,27 @@ def test_plots_of_a_48_helicopter_formation_render(tmp_path, n):
     assert len(line.get_ydata()) == 100
     assert np.min(line.get_ydata()) == pytest.approx(min(pairs), abs=0.41)  # two wobbles of 0.2 m
     assert len(figures["rows.png"].axes[0].patches) == 2 * len(rows)  # peak and RMS bars of the nine rows
+
+
+@pytest.mark.slow
+def test_the_documented_schedule_flies_to_its_end(tmp_path):
+    """docs/formations.md's ``heliform-gcs fly configs/formation_changes.yaml``,
+    as a user runs it (lockstep, the default real fleet): its 92 s are flown
+    and the flight ends on its own (it once stalled at t = 56 s for good),
+    every scheduled change is in the summary's formations and events, no
+    helicopter comes closer than the limit, and nothing stalled."""
+    out = tmp_path / "run"
+    res = _fly(ROOT / "configs" / "formation_changes.yaml", out)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["simulated_s"] == pytest.approx(92.0, abs=0.02)
+    assert summary["stalled"] is None and not summary["breach"]
+    names = [Path(f["formation"]).name for f in summary["formations"]]
+    assert names == ["triangle6.yaml", "line6_mixed.yaml", "line6_reversed.yaml", "v6.yaml", "v6_swapped.yaml"]
+    assert [f["from_s"] for f in summary["formations"][1:]] == [15.0, 35.0, 55.0, 72.0]
+    changes = [e for e in summary["events"] if e.get("kind") == "change"]
+    assert [e["t_s"] for e in changes] == [15.0, 35.0, 55.0, 72.0]
+    # Every warning a process printed is an event (re-inits among them: see
+    # docs/formations.md on the line's reversal), and no process failed.
+    assert not [e for e in summary["events"] if e.get("kind") in ("exited", "silent", "simulator", "stalled")]
+    assert summary["min_distance"]["distance_m"] >= summary["min_separation_m"]
