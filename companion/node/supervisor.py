@@ -50,6 +50,7 @@ from companion.mav.protocol import (
 HOVER_HOLD = HOLD  # the name this module had for it
 REINIT_HOLD_S = 0.5  # simulated seconds in hover-hold after a failed solve
 MODE_RETRY_S = 0.5  # wall seconds between mode requests the vehicle has not confirmed
+OWN_MODE_S = 3.0  # wall seconds a mode it asked for is taken for its own: two 1 Hz heartbeats and a margin
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,8 @@ class Supervisor:
     overridden: bool = False
     last_mode: str | None = None
     last_armed: bool = False
+    asked_mode: str | None = None  # the last mode other than OFFBOARD this companion asked for (its hold)
+    asked_at: float = -math.inf  # when (wall time)
     counters: Counter = field(default_factory=Counter)
     texts: list[tuple[int, str]] = field(default_factory=list)
     _resume: int = WAITING  # the state to go back to when a lost vehicle link is back
@@ -266,7 +269,7 @@ class Supervisor:
         vehicle's offboard-loss failsafe (``VehicleLink.paused_lately``): a
         mode change then is taken as that failsafe's and taken back; one
         while they streamed is someone else's, and is left alone."""
-        self._note_override(mode, armed, streaming and not paused)
+        self._note_override(now, mode, armed, streaming and not paused)
         if self.role is None:
             return None
         if self.want_mode == OFFBOARD:
@@ -283,17 +286,25 @@ class Supervisor:
         if now - self.last_request <= MODE_RETRY_S:
             return None
         self.last_request = now
+        if self.want_mode != OFFBOARD:
+            self.asked_mode, self.asked_at = self.want_mode, now
         return self.want_mode
 
-    def _note_override(self, mode: str | None, armed: bool, streaming: bool) -> None:
+    def _note_override(self, now: float, mode: str | None, armed: bool, streaming: bool) -> None:
         flew = self.last_mode == OFFBOARD and self.last_armed
+        # Its own hold, reported by a heartbeat that came after it was over
+        # (heartbeats come at 1 Hz; a hold can be shorter): not someone else's.
+        own = armed and mode == self.asked_mode and now - self.asked_at <= OWN_MODE_S
         if mode == OFFBOARD and armed:
             self.overridden = False
+        elif own:
+            pass
         elif flew and streaming and self.want_mode == OFFBOARD and self.role is not None and not self.overridden:
             self.overridden = True
             self.counters["overridden"] += 1
-            what = "disarmed" if not armed else "taken out of offboard"
-            self.texts.append((mav.MAV_SEVERITY_WARNING, f"vehicle {what} by another: not taking it back"))
+            # (STATUSTEXT carries 50 characters.)
+            what = "disarmed" if not armed else "left offboard"
+            self.texts.append((mav.MAV_SEVERITY_WARNING, f"vehicle {what} by another: not taken back"))
         self.last_mode, self.last_armed = mode, armed
 
     def take_texts(self) -> list[tuple[int, str]]:

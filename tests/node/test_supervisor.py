@@ -198,16 +198,27 @@ def test_a_mode_change_by_someone_else_is_left_alone_a_failsafe_is_taken_back():
     flying = {"armed": True, "heard": (1,), "streaming": True, "paused": False}
     assert sup.mode_request(now=1.0, mode=OFFBOARD, **flying) is None
     assert sup.mode_request(now=2.0, mode=HOVER_HOLD, **flying) is None  # someone else's LOITER
-    assert texts(sup) == ["vehicle taken out of offboard by another: not taking it back"]
+    assert texts(sup) == ["vehicle left offboard by another: not taken back"]
     assert sup.counters["overridden"] == 1
     assert all(sup.mode_request(now=2.0 + k, mode=HOVER_HOLD, **flying) is None for k in range(1, 20))
     assert texts(sup) == []  # said once
     assert sup.mode_request(now=30.0, mode=OFFBOARD, **flying) is None  # handed back: flying again
     assert sup.mode_request(now=31.0, mode=OFFBOARD, **{**flying, "armed": False}) is None  # disarmed by another
-    assert texts(sup) == ["vehicle disarmed by another: not taking it back"]
+    assert texts(sup) == ["vehicle disarmed by another: not taken back"]
     # A new role from the ground station is a new order: control is taken again.
     sup.taken(Role(L_ALPHA, (1,), (5.0, math.pi, 0.0, 0.0)))
     assert sup.mode_request(now=40.0, mode=HOVER_HOLD, **flying) == OFFBOARD
+    # Its own hold, over before the heartbeat that reports it came (1 Hz):
+    # that LOITER is its own request's, not someone else's.
+    own = follower()
+    own.taken(BEHIND_1)
+    assert own.mode_request(now=1.0, mode=OFFBOARD, **flying) is None
+    own.hold(HOLD_LEADER_LOST, t=5.0)
+    assert own.mode_request(now=5.0, mode=OFFBOARD, **flying) == HOVER_HOLD
+    own.want_mode = OFFBOARD  # the hold ended (its leader back) before the vehicle said LOITER
+    assert own.mode_request(now=5.4, mode=OFFBOARD, **flying) is None
+    assert own.mode_request(now=6.0, mode=HOVER_HOLD, **flying) == OFFBOARD
+    assert own.counters["overridden"] == 0
     # The set-points paused (the companion was stopped, its link lost): the
     # mode change is the vehicle's failsafe, and is taken back.
     back = follower()

@@ -135,7 +135,7 @@ def test_mavproxy_reads_every_vehicle_and_its_mode_change_is_in_the_summary(tmp_
     assert OFFBOARD in modes and LOITER in modes[modes.index(OFFBOARD) :]
     after = modes[modes.index(LOITER, modes.index(OFFBOARD)) :]
     assert OFFBOARD not in after, after
-    said = [e for e in summary["events"] if e["sysid"] == 1 and "by another: not taking it back" in e["what"]]
+    said = [e for e in summary["events"] if e["sysid"] == 1 and "by another: not taken back" in e["what"]]
     assert len(said) == 1 and said[0]["kind"] == "warning", summary["events"]
     outside = summary["gcs_out"]["from_outside"]
     assert outside["ids"] == ["255:230"] and outside["messages"] > 0 and outside["routed_datagrams"] > 0
