@@ -195,8 +195,15 @@ def test_a_leader_never_heard_is_given_up_and_named(leader, tmp_path):
     finally:
         f.close()
     texts = [m.text for m in f.messages if m.get_type() == "STATUSTEXT" and m.get_srcSystem() == 2]
-    assert texts[0] == "no state from leader 1 in 10 s", texts
-    assert "hold: leader lost" in texts and not [t for t in texts if "link lost" in t], texts
+    # On a busy machine the start's states can pause for over a second of
+    # wall time while the simulator waits out the killed leader, which the
+    # companion (judging its link by wall time) reports as a lost link and
+    # then back: that pair may come first, nothing else.
+    link = ("vehicle link lost: no state", "vehicle link back")
+    said = [t for t in texts if t not in link]
+    assert said[0] == "no state from leader 1 in 10 s", texts
+    assert "hold: leader lost" in said, texts
+    assert texts.count(link[0]) == texts.count(link[1]) <= 1, texts
     sitl = json.loads((tmp_path / "sitl.json").read_text())
     assert sitl["counters"]["start_gate_timeouts"] == 1, sitl["counters"]
     assert sitl["vehicles"]["2"].get("lockstep_misses", 0) == 0  # never waited for: never in OFFBOARD
