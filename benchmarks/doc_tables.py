@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -33,6 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import yaml
+
+from benchmarks.report import machine
 
 ROOT = Path(__file__).resolve().parents[1]
 TABLES = ROOT / "docs" / "tables"
@@ -60,19 +60,6 @@ AUTOPILOT_CELLS = (
     Cell("px4", "attitude", "constant_velocity"),
 )
 PHASES = (("before_gust", "rms_m"), ("during_gust", "rms_m"), ("after_gust", "rms_m"), ("after_gust", "max_m"))
-
-
-def machine() -> str:
-    """The CPU's model name and the load at the start: what the figures were flown on."""
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{os.cpu_count()}-core {model}, load average {os.getloadavg()[0]:.1f} at the start"
 
 
 def tree() -> str:
@@ -139,7 +126,7 @@ SECTIONS = {"autopilots": (ROOT / "docs" / "autopilots.md", autopilots, autopilo
 def block(name: str, table: str, data: dict) -> str:
     return (
         f"<!-- table {name} -->\n"
-        f"Flown {data['flown']} on a {data['machine']}, tree {data['tree']}"
+        f"Flown {data['flown']} on {data['machine']}, tree {data['tree']}"
         f" (`python benchmarks/doc_tables.py --only {name}`).\n\n{table}\n<!-- end table {name} -->"
     )
 

@@ -43,7 +43,7 @@ import numpy as np
 from companion.config.loader import load_yaml
 from companion.config.scenario import Scenario, load_scenario
 from companion.mav.protocol import COMPANION_PORT_OFFSET
-from groundstation.flight import EXIT_BREACH
+from groundstation.flight import EXIT_BREACH, TEXT_KINDS
 from groundstation.formation import formation_of
 
 # The start offsets' own random stream: apart from the simulator's, whose
@@ -63,7 +63,7 @@ class CampaignError(ValueError):
 
 
 FAULT_KINDS = ("exited", "silent", "simulator", "stalled", "fault")
-WARNING_KINDS = ("hold", "failsafe", "re-init", "link lost", "refused", "controller error", "warning")
+WARNING_KINDS = (*(kind for kind, _ in TEXT_KINDS), "warning")  # the kinds of a process's warnings
 
 
 def parse_seeds(text: str) -> list[int]:

@@ -92,7 +92,7 @@ def render(tlog: str | Path, out_dir: str | Path | None = None, inspect=None) ->
     traj = save(trajectories_plot(plt, tr), "trajectories.png", dpi=110, bbox_inches="tight")
     err = save(errors_plot(plt, messages), "errors.png", dpi=100)
     t, pos, ids = tr.on_grid(10.0)
-    plan = save(plan_view(plt, t, pos, ids, leader_links(messages), tr.clock), "plan.png", dpi=120, bbox_inches="tight")
+    plan = save(plan_view(plt, t, pos, ids, leader_links(messages)), "plan.png", dpi=120, bbox_inches="tight")
     sep = save(separation_plot(plt, t, pos, ids, context), "separation.png", dpi=110)
     out = [traj, err, plan, sep]
     tables = _row_tables(context)
@@ -304,7 +304,7 @@ def _snapshot_times(t: np.ndarray, count: int = 10) -> np.ndarray:
     return np.arange(t[0], t[-1] + 1e-9, every)
 
 
-def plan_view(plt, t, pos, ids, links, clock: str = ""):
+def plan_view(plt, t, pos, ids, links):
     """Top-down plan in the group frame: paths, and the formation every few
     seconds with its leader links."""
     n = len(ids)

@@ -38,6 +38,17 @@ def _fly(out: Path, *extra: str, timeout: float = 900) -> subprocess.CompletedPr
     )
 
 
+def _start_fly(scenario: Path, out: Path, *extra: str) -> subprocess.Popen:
+    """``heliform-gcs fly SCENARIO --out OUT --no-progress`` in the background, its output piped."""
+    return subprocess.Popen(
+        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", *extra],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
 def _check_flight(out: Path, duration: float) -> dict:
     summary = strict_loads((out / "summary.json").read_text())
     strict_loads((out / "flight.json").read_text())
@@ -152,24 +163,7 @@ def test_reconfigure_triangle_to_line_mid_flight(tmp_path):
     line over 10 s, and the line settles."""
     out = tmp_path / "run"
     scenario = _scenario_straight_calm(tmp_path)
-    fly = subprocess.Popen(
-        [
-            *GCS,
-            "fly",
-            str(scenario),
-            "--out",
-            str(out),
-            "--no-progress",
-            "--duration",
-            "45",
-            "--base-port",
-            str(free_block()),
-        ],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    fly = _start_fly(scenario, out, "--duration", "45", "--base-port", str(free_block()))
     try:
         deadline = time.monotonic() + 300
         rows = None
@@ -403,13 +397,7 @@ def test_status_answers_for_every_running_companion_and_no_answer_for_a_killed_o
     scenario = write_scenario(tmp_path / "three.yaml", vehicles, duration=600.0, formation=formation)
     out = tmp_path / "run"
     paced = ["--speedup", "0.1", "--base-port", str(free_block())]
-    fly = subprocess.Popen(
-        [*GCS, "fly", str(scenario), "--out", str(out), "--no-progress", "--no-plots", "--gcs-out", "none", *paced],
-        cwd=ROOT,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    fly = _start_fly(scenario, out, "--no-plots", "--gcs-out", "none", *paced)
     try:
         deadline = time.monotonic() + 300
         while not ((out / "flight.json").exists() and '"flying"' in (out / "flight.json").read_text()):
