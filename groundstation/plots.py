@@ -237,7 +237,8 @@ def rows_plot(plt, tables: list[tuple[str, list[dict]]]):
     leaders, with the amplification from the row ahead, one panel per
     formation flown (the summary's rows)."""
     widths = [max(4.0, 0.6 * len(rows) + 2.5) for _, rows in tables]
-    fig, axes = plt.subplots(1, len(tables), figsize=(sum(widths), 4.2), squeeze=False, width_ratios=widths)
+    # At least as wide as the title: one panel of two rows would cut it off.
+    fig, axes = plt.subplots(1, len(tables), figsize=(max(sum(widths), 7.5), 4.2), squeeze=False, width_ratios=widths)
     for ax, (label, rows) in zip(axes[0], tables, strict=True):
         r = [row["row"] for row in rows]
         x = np.arange(len(r))
