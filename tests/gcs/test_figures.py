@@ -175,7 +175,7 @@ def test_rows_figure_says_there_is_nothing_after_convergence_yet(flown):
     assert all(r["peak_m"] is None for r in rows)
     fig = figures["rows.png"]
     title = fig._suptitle.get_window_extent(fig.canvas.get_renderer())
-    assert 0 <= title.x0 and title.x1 <= fig.bbox.x1  # the title fits: one panel of two rows cut it off
+    assert title.x0 >= 0 and title.x1 <= fig.bbox.x1  # the title fits: one panel of two rows cut it off
     texts = [t.get_text() for t in fig.axes[0].texts]
     assert any(t.startswith("nothing after convergence yet") for t in texts), texts
     assert summary["duration_s"] == DURATION
