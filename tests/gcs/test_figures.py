@@ -174,7 +174,9 @@ def test_rows_figure_says_there_is_nothing_after_convergence_yet(flown):
     assert [r["row"] for r in rows] == [1, 2]
     assert all(r["peak_m"] is None for r in rows)
     fig = figures["rows.png"]
-    title = fig._suptitle.get_window_extent(fig.canvas.get_renderer())
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # the figure is closed once saved: a canvas again
+
+    title = fig._suptitle.get_window_extent(FigureCanvasAgg(fig).get_renderer())
     assert title.x0 >= 0 and title.x1 <= fig.bbox.x1  # the title fits: one panel of two rows cut it off
     texts = [t.get_text() for t in fig.axes[0].texts]
     assert any(t.startswith("nothing after convergence yet") for t in texts), texts
