@@ -32,9 +32,11 @@ from pathlib import Path
 
 import yaml
 
-from benchmarks.report import machine
-
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script: the benchmarks' shared pieces, as string_stability.py has them
+
+from benchmarks.report import machine  # noqa: E402
+
 TABLES = ROOT / "docs" / "tables"
 PAPER = ROOT / "configs" / "paper_triangle6.yaml"
 
